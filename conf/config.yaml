@@ -1,0 +1,20 @@
+# Primary config of `python -m truck_lanes.run`. The schema (types, defaults = the paper's
+# hyperparameters) is truck_lanes.agents.config.RunConfig, registered as `run_schema`.
+defaults:
+  - run_schema
+  - agent: agent2
+  - net: cnn
+  - env: highway
+  # The paper's run length for this agent/net pair (3M steps for Agent2-FCNN).
+  - optional agent_net: ${agent}_${net}
+  - experiment: null
+  - _self_
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${env.name}/${agent.name}-${net.name}/seed${seed}
+  sweep:
+    dir: multirun/${experiment_name}
+    subdir: ${env.name}/${agent.name}-${net.name}/seed${seed}

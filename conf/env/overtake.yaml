@@ -1,0 +1,3 @@
+# Two-lane road with oncoming traffic (SPEC §3).
+name: overtake
+id: TruckOvertake-v0

@@ -1,0 +1,21 @@
+"""Agents of the paper: Double DQN with the FCNN or the vehicle CNN (SPEC §7).
+
+Layer: imports ``truck_lanes.envs`` and ``truck_lanes.sim`` at most, never Hydra.
+"""
+
+from truck_lanes.agents.buffers import PaperReplayBuffer
+from truck_lanes.agents.callbacks import PaperEvalCallback, ProgressCallback
+from truck_lanes.agents.dqn import DoubleDQN
+from truck_lanes.agents.networks import VehicleConvExtractor, net_policy_kwargs
+from truck_lanes.agents.policy import SB3Policy, load_policy
+
+__all__ = [
+    "DoubleDQN",
+    "PaperEvalCallback",
+    "PaperReplayBuffer",
+    "ProgressCallback",
+    "SB3Policy",
+    "VehicleConvExtractor",
+    "load_policy",
+    "net_policy_kwargs",
+]

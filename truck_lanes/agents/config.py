@@ -1,0 +1,183 @@
+"""Schemas of a training run, as plain dataclasses (SPEC §7; no Hydra import here).
+
+``truck_lanes.run`` registers :class:`RunConfig` in Hydra's ConfigStore, so a typo or a value
+of the wrong type in any override fails when the config is composed. The checks that types
+cannot express (allowed names, ranges) run in ``__post_init__``, which
+``OmegaConf.to_object`` calls when ``train`` converts the composed config.
+
+The defaults are the paper's (Table II of Hoel et al. 2018, SPEC §7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+AGENTS = ("agent1", "agent2")
+NETS = ("fcnn", "cnn")
+SCENARIOS = ("highway", "overtake")
+
+
+def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not allowed: choose one of {list(allowed)}")
+
+
+def _positive(name: str, value: float, *, zero_ok: bool = False) -> None:
+    if value < 0 or (value == 0 and not zero_ok):
+        raise ValueError(f"{name}={value!r} must be {'>= 0' if zero_ok else '> 0'}")
+
+
+@dataclass
+class AgentConfig:
+    """Which agent of the paper: its action space (SPEC §4)."""
+
+    name: str = "agent2"
+    """"agent1" (lane changes, IDM speed; 3 actions) or "agent2" (lane and speed; 6)."""
+
+    def __post_init__(self) -> None:
+        _allowed("agent.name", self.name, AGENTS)
+
+
+@dataclass
+class NetConfig:
+    """The Q-network (SPEC §7)."""
+
+    name: str = "cnn"
+    """"fcnn" (27→512→512→n) or "cnn" (VehicleConvExtractor, then the 64-unit head)."""
+    hidden: list[int] = field(default_factory=lambda: [64])
+    """Hidden layers of the MLP part: [512, 512] for the FCNN, [64] (n_full) for the CNN."""
+    n_filters: list[int] = field(default_factory=lambda: [32, 32])
+    """CNN filters (n_conv1, n_conv2); unused by the FCNN."""
+    conv_impl: str = "linear"
+    """How the CNN's convolutions are computed: "linear" (fast) or "conv1d"; same function."""
+
+    def __post_init__(self) -> None:
+        _allowed("net.name", self.name, NETS)
+        _allowed("net.conv_impl", self.conv_impl, ("linear", "conv1d"))
+        if len(self.n_filters) != 2:
+            raise ValueError(f"net.n_filters={self.n_filters!r} must have 2 entries")
+        for i, h in enumerate([*self.hidden, *self.n_filters]):
+            _positive(f"net layer size #{i}", h)
+
+
+@dataclass
+class EnvConfig:
+    """The scenario (SPEC §3)."""
+
+    name: str = "highway"
+    """Scenario name for the evaluation harness: "highway" or "overtake"."""
+    id: str = "TruckHighway-v0"
+    """Gymnasium id of the training env ("module:Id" imports the module first)."""
+    sim: dict[str, Any] = field(default_factory=dict)
+    """Nested SimParams overrides, e.g. {idm: {T: 1.2}}; applied to training and evaluation."""
+
+    def __post_init__(self) -> None:
+        _allowed("env.name", self.name, SCENARIOS)
+
+
+@dataclass
+class TrainConfig:
+    """Double DQN hyperparameters (paper Table II, SPEC §7)."""
+
+    total_timesteps: int = 2_000_000
+    """Env steps of the run (paper: 2M; 3M for Agent2-FCNN, see conf/agent_net)."""
+    learning_rate: float = 2.5e-4
+    """RMSProp learning rate η."""
+    rmsprop_alpha: float = 0.9
+    """RMSProp decay ρ (torch ``alpha``)."""
+    rmsprop_eps: float = 1e-7
+    """RMSProp ε, added outside the square root as in Keras ≤ 2.2 and torch."""
+    gamma: float = 0.99
+    """Discount factor γ."""
+    buffer_size: int = 500_000
+    """Replay memory M_replay [transitions]."""
+    learning_starts: int = 50_000
+    """N_start: env steps of uniform random actions before learning starts."""
+    batch_size: int = 32
+    """Mini-batch M_mini."""
+    target_update_interval: int = 30_000
+    """N_update: env steps between hard target-network copies."""
+    train_freq: int = 1
+    """Env steps between gradient updates."""
+    gradient_steps: int = 1
+    """Gradient steps per update."""
+    exploration_initial_eps: float = 1.0
+    """ε_start."""
+    exploration_final_eps: float = 0.1
+    """ε_end."""
+    exploration_steps: int = 500_000
+    """N_ε-end: env steps (absolute, not a fraction of the run) over which ε decays."""
+    max_grad_norm: float | None = None
+    """Gradient-norm clipping; None (the paper) = no clipping."""
+    drop_last_transition: bool = True
+    """The paper's replay rule: do not store the last transition of a successful episode."""
+
+    def __post_init__(self) -> None:
+        for name in ("total_timesteps", "learning_rate", "buffer_size", "batch_size",
+                     "target_update_interval", "train_freq", "exploration_steps"):
+            _positive(f"train.{name}", getattr(self, name))
+        for name in ("learning_starts", "gradient_steps", "rmsprop_eps"):
+            _positive(f"train.{name}", getattr(self, name), zero_ok=True)
+        for name in ("gamma", "rmsprop_alpha", "exploration_initial_eps",
+                     "exploration_final_eps"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"train.{name}={v!r} must be in [0, 1]")
+        if self.max_grad_norm is not None:
+            _positive("train.max_grad_norm", self.max_grad_norm)
+
+
+@dataclass
+class EvalConfig:
+    """Periodic greedy evaluation (SPEC §6)."""
+
+    freq: int = 50_000
+    """Env steps between evaluations."""
+    n_episodes: int = 1000
+    """Evaluation episodes, on the fixed seeds seed_base + i."""
+    seed_base: int | None = None
+    """First evaluation seed; None = the harness's EVAL_SEED_BASE."""
+    harness: str = "truck_lanes.envs.evaluation:evaluate"
+    """The evaluation function, as "module:function" (CONTRACTS.md signature)."""
+    save_replay_buffer: bool = True
+    """Save the replay buffer with every checkpoint (needed for resume)."""
+
+    def __post_init__(self) -> None:
+        _positive("eval.freq", self.freq)
+        _positive("eval.n_episodes", self.n_episodes)
+        if ":" not in self.harness:
+            raise ValueError(f"eval.harness={self.harness!r} must be 'module:function'")
+
+
+@dataclass
+class RunConfig:
+    """One training run: ``python -m truck_lanes.run agent=… net=… env=… seed=…``."""
+
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    seed: int = 0
+    """Seed of the network initialisation, exploration and training traffic."""
+    resume: bool = False
+    """Continue the run in the run directory from its last checkpoint and replay buffer."""
+    experiment_name: str = "default"
+    """Names multirun sweep folders: multirun/<experiment_name>/…."""
+    device: str = "cpu"
+    """Torch device."""
+    torch_threads: int = 1
+    """Torch intra-op threads; 1 is fastest for these small nets (SPEC §9)."""
+    flush_denormal: bool = True
+    """Flush subnormal floats to zero (SPEC §9: RMSProp's averages decay into them)."""
+    progress_interval_s: float = 30.0
+    """Seconds between progress lines."""
+    verbose: int = 0
+    """SB3 verbosity."""
+
+    def __post_init__(self) -> None:
+        _positive("torch_threads", self.torch_threads)
+        _positive("progress_interval_s", self.progress_interval_s)
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed} must be >= 0")

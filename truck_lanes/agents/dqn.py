@@ -1,0 +1,316 @@
+"""Double DQN as trained in the paper (SPEC §7; Hoel et al. 2018, §II-B and §II-C.3).
+
+:class:`DoubleDQN` is a subclass of SB3's :class:`~stable_baselines3.DQN`. It changes only
+what the paper needs, at SB3's hooks:
+
+* ``train()``: the Double DQN target ``r + γ·Q_target(s', argmax_a Q_online(s', a))``
+  (:meth:`DoubleDQN.double_q_target`), instead of SB3's ``max_a Q_target``; Huber loss with
+  δ = 1 (the paper's error clipping to [−1, 1]); no gradient-norm clipping unless
+  ``max_grad_norm`` is set.
+* ε-greedy exploration that decays linearly over an absolute number of environment steps
+  (paper: 1 → 0.1 over 500,000), computed from ``num_timesteps``, so it does not depend on
+  the ``total_timesteps`` given to ``learn()`` and stays right after a resume.
+* RMSProp (``torch.optim.RMSprop(lr=2.5e-4, alpha=0.9, eps=1e-7)``) as the default optimizer.
+  Keras ≤ 2.2 (2018) computed ``p -= lr·g / (sqrt(v) + ε)``, ε outside the root, exactly as
+  torch does; tf.keras ≥ 2.3 moved ε inside the root. We follow the 2018 form.
+* The replay rule of :class:`~truck_lanes.agents.buffers.PaperReplayBuffer`
+  (``drop_last_transition``).
+
+The per-step work is trimmed without changing the algorithm: the training step samples
+plain tensors, does one online forward over ``cat(s, s')`` (for a small, overhead-bound net)
+and one target forward, and uses RMSprop's ``foreach`` kernels; action selection calls the
+Q-network directly instead of SB3's ``predict``. Save and load go through SB3
+(``DoubleDQN.load(path)``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.dqn.policies import DQNPolicy
+from torch.nn import functional as F
+
+from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
+
+RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
+"""Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
+
+FUSE_MAX_PARAMS = 50_000
+"""Below this many parameters the net is overhead-bound and ``cat(s, s')`` is one forward;
+above it the net is arithmetic-bound and s' goes through a separate no-grad forward, which
+saves the backward pass over the s' half. Either way the same numbers."""
+
+
+def paper_policy_kwargs(policy_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Fill in the paper's optimizer (RMSProp) where ``policy_kwargs`` names none."""
+    kwargs = dict(policy_kwargs or {})
+    if "optimizer_class" not in kwargs:
+        kwargs["optimizer_class"] = th.optim.RMSprop
+        kwargs["optimizer_kwargs"] = {**RMSPROP_KWARGS, **kwargs.get("optimizer_kwargs", {})}
+    return kwargs
+
+
+class DoubleDQN(DQN):
+    """Double DQN with the paper's defaults (Hoel, Wolff & Laine, ITSC 2018, Table II).
+
+    Paper: https://arxiv.org/abs/1803.10056; Double DQN: https://arxiv.org/abs/1509.06461.
+
+    The arguments are SB3 DQN's, with these differences: the defaults are the paper's;
+    ``exploration_fraction`` is replaced by ``exploration_steps`` (absolute); ``max_grad_norm``
+    defaults to ``None`` (no clipping, as in the paper); ``drop_last_transition`` switches the
+    paper's replay rule (used when ``replay_buffer_class`` is None or
+    :class:`PaperReplayBuffer`). Pass arguments by keyword.
+
+    Args:
+        policy: "MlpPolicy" or a DQNPolicy class.
+        env: the training env.
+        learning_rate: RMSProp learning rate η.
+        buffer_size: replay memory M_replay.
+        learning_starts: N_start, steps of uniform random actions before learning.
+        batch_size: mini-batch M_mini.
+        tau: target update coefficient (1 = hard copy).
+        gamma: discount γ.
+        train_freq: env steps between training calls.
+        gradient_steps: gradient steps per training call.
+        replay_buffer_class: defaults to :class:`PaperReplayBuffer`.
+        replay_buffer_kwargs: extra buffer arguments.
+        optimize_memory_usage: unsupported by PaperReplayBuffer.
+        n_steps: n-step returns; only 1 (the paper) with PaperReplayBuffer.
+        target_update_interval: N_update, env steps between target copies.
+        exploration_steps: N_ε-end, env steps over which ε decays linearly.
+        exploration_initial_eps: ε_start.
+        exploration_final_eps: ε_end.
+        max_grad_norm: gradient-norm clipping; None = none.
+        drop_last_transition: the paper's replay rule, see :mod:`truck_lanes.agents.buffers`.
+        stats_window_size: SB3 rollout statistics window.
+        tensorboard_log: SB3 TensorBoard folder.
+        policy_kwargs: e.g. from :func:`truck_lanes.agents.networks.net_policy_kwargs`; the
+            optimizer defaults to RMSProp.
+        verbose: SB3 verbosity.
+        seed: seed of SB3's generators.
+        device: torch device.
+        fuse_next_forward: one online forward over ``cat(s, s')``; None = decide by size.
+        _init_setup_model: SB3's constructor contract (load passes False).
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = DQN.policy_aliases
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy] = "MlpPolicy",
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 2.5e-4,
+        buffer_size: int = 500_000,
+        learning_starts: int = 50_000,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        target_update_interval: int = 30_000,
+        exploration_steps: int = 500_000,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.1,
+        max_grad_norm: float | None = None,
+        drop_last_transition: bool = True,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        fuse_next_forward: bool | None = None,
+        _init_setup_model: bool = True,
+    ) -> None:
+        if exploration_steps <= 0:
+            raise ValueError(f"exploration_steps={exploration_steps}: must be > 0")
+        self.drop_last_transition = drop_last_transition
+        if replay_buffer_class is None or issubclass(replay_buffer_class, PaperReplayBuffer):
+            replay_buffer_class = PaperReplayBuffer
+            replay_buffer_kwargs = {
+                "drop_last_transition": drop_last_transition,
+                **(replay_buffer_kwargs or {}),
+            }
+        super().__init__(
+            policy=policy,
+            env=env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            target_update_interval=target_update_interval,
+            # Unused: ε follows exploration_steps (see epsilon_at). SB3's DQN still builds
+            # its progress-based schedule from this value, so keep it valid.
+            exploration_fraction=1.0,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=paper_policy_kwargs(policy_kwargs),
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.exploration_steps = exploration_steps
+        self.fuse_next_forward = fuse_next_forward
+        if _init_setup_model:
+            self._setup_model()
+
+    # ----------------------------------------------------------------- model set-up
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        n_params = sum(p.numel() for p in self.q_net.parameters())
+        fuse = self.fuse_next_forward
+        self._fuse = bool(n_params < FUSE_MAX_PARAMS) if fuse is None else bool(fuse)
+        self.exploration_rate = self.epsilon_at(self.num_timesteps)
+
+    def _online(self, obs: th.Tensor) -> th.Tensor:
+        # QNetwork.forward minus preprocess_obs, which is the identity for float32 Box obs.
+        q = self.q_net
+        return q.q_net(q.features_extractor(obs))
+
+    def _target(self, obs: th.Tensor) -> th.Tensor:
+        q = self.q_net_target
+        return q.q_net(q.features_extractor(obs))
+
+    # ----------------------------------------------------------------- exploration
+
+    def epsilon_at(self, num_timesteps: int) -> float:
+        """ε of the ε-greedy policy after ``num_timesteps`` env steps (linear, then flat)."""
+        frac = min(1.0, num_timesteps / self.exploration_steps)
+        return self.exploration_initial_eps + frac * (
+            self.exploration_final_eps - self.exploration_initial_eps
+        )
+
+    def _on_step(self) -> None:
+        """Target update (every ``target_update_interval`` env steps) and ε."""
+        self._n_calls += 1
+        if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
+            self.update_target()
+        self.exploration_rate = self.epsilon_at(self.num_timesteps)
+        self.logger.record("rollout/exploration_rate", self.exploration_rate)
+
+    @th.no_grad()
+    def update_target(self) -> None:
+        """Set θ⁻ ← τ·θ + (1 − τ)·θ⁻ (a hard copy for the paper's τ = 1)."""
+        online = list(self.q_net.parameters())
+        target = list(self.q_net_target.parameters())
+        if self.tau == 1.0:
+            th._foreach_copy_(target, online)
+        else:
+            th._foreach_lerp_(target, online, self.tau)
+
+    @th.no_grad()
+    def greedy_actions(self, obs: np.ndarray | th.Tensor) -> np.ndarray:
+        """Greedy actions of the online net for a (B, obs_dim) batch."""
+        x = th.as_tensor(obs, dtype=th.float32, device=self.device)
+        if x.dim() == 1:
+            x = x.unsqueeze(0)
+        return self._online(x).argmax(dim=1).cpu().numpy()
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # The same draws as SB3's DQN.predict (one np.random.rand() per call, then a uniform
+        # action per env), with the greedy branch calling the Q-network directly.
+        if self.num_timesteps < learning_starts or np.random.rand() < self.exploration_rate:
+            action = np.array([self.action_space.sample() for _ in range(n_envs)])
+        else:
+            assert self._last_obs is not None
+            action = self.greedy_actions(self._last_obs)  # type: ignore[arg-type]
+        return action, action
+
+    # ----------------------------------------------------------------- learning
+
+    @staticmethod
+    def double_q_target(
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        gamma: float,
+        next_q_online: th.Tensor,
+        next_q_target: th.Tensor,
+    ) -> th.Tensor:
+        """The Double DQN target (van Hasselt et al. 2016; paper Eq. 3).
+
+        ``y = r + γ·(1 − done)·Q_target(s', argmax_a Q_online(s', a))``.
+
+        Args:
+            rewards: (B, 1).
+            dones: (B, 1), 1 for terminal transitions.
+            gamma: discount γ.
+            next_q_online: (B, n_actions) online-net Q-values at s' (selects the action).
+            next_q_target: (B, n_actions) target-net Q-values at s' (evaluates it).
+
+        Returns:
+            (B, 1) targets, without gradient.
+        """
+        best = next_q_online.argmax(dim=1, keepdim=True)
+        next_q = next_q_target.gather(1, best)
+        return (rewards + gamma * (1.0 - dones) * next_q).detach()
+
+    def _loss(self, batch: TensorBatch) -> th.Tensor:
+        obs, actions, next_obs, dones, rewards = batch
+        if self._fuse:
+            q_all = self._online(th.cat((obs, next_obs)))
+            q, next_q_online = q_all.split(obs.shape[0])
+            next_q_online = next_q_online.detach()
+        else:
+            q = self._online(obs)
+            with th.no_grad():
+                next_q_online = self._online(next_obs)
+        with th.no_grad():
+            next_q_target = self._target(next_obs)
+        target = self.double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
+        q_taken = q.gather(1, actions)
+        # Huber with δ = 1 is the paper's clipping of the TD error to [−1, 1].
+        return F.smooth_l1_loss(q_taken, target, beta=1.0)
+
+    def train(self, gradient_steps: int, batch_size: int = 32) -> None:
+        """Do ``gradient_steps`` Double DQN updates on uniform mini-batches."""
+        self._update_learning_rate(self.policy.optimizer)
+        buffer = self.replay_buffer
+        sample = (
+            buffer.sample_tensors
+            if isinstance(buffer, PaperReplayBuffer)
+            else lambda n: TensorBatch(*buffer.sample(n)[:5])  # type: ignore[union-attr]
+        )
+        optimizer = self.policy.optimizer
+        loss = th.zeros(())
+        for _ in range(gradient_steps):
+            loss = self._loss(sample(batch_size))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            optimizer.step()
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", loss.item())
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_fuse"]

@@ -1,0 +1,61 @@
+"""The agents' action spaces (paper Table II) and their mapping onto simulator commands."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from truck_lanes.sim.layout import E_COLL, E_DIST, E_OFF, E_TIME, P_DMAX
+from truck_lanes.sim.core import BatchedSim
+
+AGENTS = ("agent1", "agent2")
+
+ACTION_NAMES: dict[str, tuple[str, ...]] = {
+    # Agent1: lane changes only; the speed comes from IDM.
+    "agent1": ("stay", "left", "right"),
+    # Agent2: accelerations held over the 1 s interval, or a lane change at constant speed.
+    "agent2": ("keep", "brake2", "brake9", "accel2", "left", "right"),
+}
+
+
+class ActionTable(NamedTuple):
+    """Simulator commands per discrete action: setpoint change, acceleration, IDM on/off."""
+
+    lateral: np.ndarray
+    """+1 left, -1 right, 0 stay."""
+    accel: np.ndarray
+    """Held acceleration [m/s²] where ``use_idm`` is false."""
+    use_idm: np.ndarray
+
+
+def action_table(agent: str) -> ActionTable:
+    """The commands of each action of ``agent``.
+
+    Raises:
+        ValueError: an unknown agent, naming the allowed ones.
+    """
+    if agent == "agent1":
+        return ActionTable(np.array([0, 1, -1]), np.zeros(3), np.ones(3, dtype=bool))
+    if agent == "agent2":
+        return ActionTable(
+            np.array([0, 0, 0, 0, 1, -1]),
+            np.array([0.0, -2.0, -9.0, 2.0, 0.0, 0.0]),
+            np.zeros(6, dtype=bool),
+        )
+    raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
+
+
+def episode_end(sim: BatchedSim, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(terminated, truncated)`` per row, after a decision.
+
+    A crash or driving off the road terminates. Reaching d_max, checked once per decision,
+    or the scenario's time limit truncates (SPEC §4).
+    """
+    ego = sim.ego[rows]
+    terminated = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
+    truncated = ~terminated & (
+        (ego[:, E_DIST] >= sim.p[P_DMAX])
+        | (ego[:, E_TIME] >= sim.params.scenario.max_duration - 1e-9)
+    )
+    return terminated, truncated

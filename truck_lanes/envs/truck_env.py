@@ -1,0 +1,283 @@
+"""Gymnasium environments TruckHighway-v0 and TruckOvertake-v0."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, episode_end
+from truck_lanes.sim.core import OBS_SIZE, BatchedSim
+from truck_lanes.sim.layout import E_COLL, E_DIST, E_LANE, E_NEAR, E_OFF, E_SET, E_TIME, V_V
+from truck_lanes.sim.params import SimParams, highway_scenario, overtake_scenario
+
+SCENARIOS = ("highway", "overtake")
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Reward terms of the paper (Sect. II-C); the terms add up (SPEC §4 D)."""
+
+    progress_scale: float = 25.0
+    """Δd_max = Δt·v_max: the progress reward is Δd / Δd_max [m]."""
+    collision: float = -10.0
+    """Reward on a collision, which terminates [-]."""
+    off_road: float = -10.0
+    """Reward for changing lanes off the road, which terminates [-]."""
+    near_collision: float = -10.0
+    """Reward for a near collision (gap under 4.8 m), at most once per decision [-]."""
+    lane_change: float = -1.0
+    """Reward when a lane-change action is chosen [-]."""
+
+
+def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None) -> SimParams:
+    """The simulation parameters of ``scenario``, with optional nested overrides.
+
+    Raises:
+        ValueError: an unknown scenario or override field, naming the allowed values.
+    """
+    if scenario not in SCENARIOS:
+        raise ValueError(f"scenario={scenario!r} is not allowed: choose one of "
+                         f"{', '.join(SCENARIOS)}")
+    if isinstance(sim, SimParams):
+        if sim.scenario.kind != scenario:
+            raise ValueError(f"sim.scenario.kind={sim.scenario.kind!r} does not match "
+                             f"scenario={scenario!r}")
+        return sim
+    overrides = dict(sim or {})
+    base_scenario = highway_scenario if scenario == "highway" else overtake_scenario
+    sc = base_scenario(**overrides.pop("scenario", {}))
+    return SimParams(scenario=sc).replace(**overrides)
+
+
+def observation_space() -> spaces.Box:
+    """The 27-float Box of SPEC §4, with the bounds each entry can reach."""
+    low = np.tile(np.array([-1.0, -2.0, -1.0], dtype=np.float32), 9)
+    high = np.tile(np.array([1.0, 2.0, 1.0], dtype=np.float32), 9)
+    low[:3] = 0.0
+    high[:3] = 1.0
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+class TruckEnv(gym.Env[np.ndarray, np.int64]):
+    """A truck-semitrailer deciding lane changes (and speed) among passenger cars.
+
+    ## Description
+    Re-implements the traffic cases of Hoel, Wolff & Laine, "Automated Speed and Lane Change
+    Decision Making using Deep Reinforcement Learning" (ITSC 2018). The ego is a 16.5 m
+    truck-semitrailer (kinematic tractor–semitrailer model, two-point lateral controller);
+    the cars follow IDM along position-indexed desired-speed trajectories and keep their
+    lanes. ``TruckHighway-v0``: a one-way 3-lane highway with 8 cars. ``TruckOvertake-v0``:
+    a two-lane road whose left lane carries oncoming traffic, with one slow car ahead.
+
+    ## Action Space
+    ``Discrete(3)`` for ``agent="agent1"``: 0 stay, 1 change left, 2 change right; the speed
+    follows IDM (v0 = 25 m/s). ``Discrete(6)`` for ``agent="agent2"``: 0 keep speed,
+    1 −2 m/s², 2 −9 m/s², 3 +2 m/s² (held for the 1 s interval, speed clipped to [0, 25] m/s),
+    4 change left, 5 change right (both at constant speed). A lane change moves the
+    controller's setpoint one lane from the current setpoint, also during a change.
+
+    ## Observation Space
+    ``Box(27,)`` of float32:
+
+    | index | meaning | range |
+    |---|---|---|
+    | 0 | ego speed / 25 m/s | [0, 1] |
+    | 1 | a lane exists left of the ego's lane (front axle) | {0, 1} |
+    | 2 | a lane exists right of the ego's lane | {0, 1} |
+    | 3+3i | Δs_i / 200 m, centre to centre, ahead positive | [−1, 1] |
+    | 4+3i | Δv_i / 33.3 m/s, with the sign of travel (oncoming negative) | [−2, 2] |
+    | 5+3i | lane offset: −1, −0.5, 0, 0.5, 1 (left positive) | [−1, 1] |
+
+    for vehicles i = 0..7 sorted by |Δs|, nearest first; absent slots are (−1, 0, 0).
+
+    ## Rewards
+    Per decision, the sum of ``info["rewards"]``: ``progress`` Δd/25 m (the distance clipped
+    at d_max); ``collision`` −10; ``off_road`` −10; ``near_collision`` −10 when the bumper gap
+    to a laterally overlapping vehicle falls under 4.8 m during the interval;
+    ``lane_change`` −1 when a lane-change action is chosen.
+
+    ## Starting State
+    Highway: ego in the middle lane at 25 m/s; 8 cars at random lanes and positions within
+    200 m centred on the ego, at least 25 m apart bumper to bumper within a lane; cars ahead
+    get slow trajectories in [16.7, 23.6] m/s, cars behind fast ones in [26.4, 33.3] m/s.
+    Overtaking: ego in the right lane at 25 m/s, a slow car 50 m ahead, two slow oncoming
+    cars 300–1100 m ahead. States with an unavoidable collision are redrawn.
+
+    ## Episode End
+    ``terminated``: a collision (oriented-box overlap with any car) or a lane change off the
+    road. ``truncated``: the ego has driven d_max (800 m highway, 1,200 m overtaking; checked
+    once per decision), or the time limit ``scenario.max_duration`` passed.
+
+    ## Arguments
+    - ``agent``: ``"agent1"`` or ``"agent2"`` (default ``"agent2"``).
+    - ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
+    - ``sim``: a :class:`~truck_lanes.sim.params.SimParams`, or a dict of nested overrides,
+      e.g. ``{"idm": {"T": 1.2}, "scenario": {"n_cars": 6}}``.
+    - ``reward``: a :class:`RewardParams` or a dict of its fields.
+
+    ## Version History
+    - v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+
+    def __init__(
+        self,
+        scenario: str = "highway",
+        agent: str = "agent2",
+        render_mode: str | None = None,
+        sim: SimParams | dict[str, Any] | None = None,
+        reward: RewardParams | dict[str, Any] | None = None,
+    ) -> None:
+        if agent not in AGENTS:
+            raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r} is not allowed: choose None or one "
+                             f"of {', '.join(self.metadata['render_modes'])}")
+        self.scenario = scenario
+        self.agent = agent
+        self.render_mode = render_mode
+        self.params = make_sim_params(scenario, sim)
+        if reward is None:
+            reward = RewardParams()
+        elif isinstance(reward, dict):
+            names = {f.name for f in dataclasses.fields(RewardParams)}
+            unknown = set(reward) - names
+            if unknown:
+                raise ValueError(f"unknown field reward.{sorted(unknown)[0]!r}; allowed fields: "
+                                 f"{', '.join(sorted(names))}")
+            reward = RewardParams(**reward)
+        self.reward_params = reward
+        self.action_names = ACTION_NAMES[agent]
+        self.observation_space = observation_space()
+        self.action_space = spaces.Discrete(len(self.action_names))
+        self.sim = BatchedSim(self.params, 1)
+        self._rows = np.zeros(1, dtype=np.int64)
+        self._obs = np.empty((1, OBS_SIZE), dtype=np.float32)
+        table = action_table(agent)
+        # One preallocated command triple per action keeps step() free of allocations.
+        self._commands = [
+            (table.lateral[a:a + 1].copy(), table.accel[a:a + 1].copy(),
+             table.use_idm[a:a + 1].copy())
+            for a in range(len(self.action_names))
+        ]
+        self._needs_reset = True
+        self._renderer: Any = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Draw a new initial state from the env's generator (seeded by ``seed``)."""
+        super().reset(seed=seed)
+        self.sim.reset(0, self.np_random)
+        self._needs_reset = False
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), self._info(None)
+
+    def step(
+        self, action: np.int64 | int
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply one decision and simulate one decision interval (1 s)."""
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset() or after the episode ended; "
+                               "call reset() first")
+        try:
+            a = int(action)
+            valid = a == action and 0 <= a < self.action_space.n
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            raise ValueError(
+                f"action={action!r} is not in the action space Discrete({self.action_space.n})"
+                f" of {self.agent}: allowed " +
+                ", ".join(f"{i} ({n})" for i, n in enumerate(self.action_names)))
+        sim, rows = self.sim, self._rows
+        d_max = self.params.scenario.d_max
+        d_before = min(sim.ego[0, E_DIST], d_max)
+        lateral, accel, use_idm = self._commands[a]
+        sim.command(rows, lateral, accel, use_idm)
+        if sim.ego[0, E_OFF] == 0.0:
+            sim.advance(rows)
+        terminated_a, truncated_a = episode_end(sim, rows)
+        terminated, truncated = bool(terminated_a[0]), bool(truncated_a[0])
+        rp = self.reward_params
+        ego = sim.ego[0]
+        rewards = {
+            "progress": (min(ego[E_DIST], d_max) - d_before) / rp.progress_scale,
+            "collision": rp.collision if ego[E_COLL] else 0.0,
+            "off_road": rp.off_road if ego[E_OFF] else 0.0,
+            "near_collision": rp.near_collision if ego[E_NEAR] else 0.0,
+            "lane_change": rp.lane_change if lateral[0] != 0 else 0.0,
+        }
+        self._needs_reset = terminated or truncated
+        if self.render_mode == "human":
+            self.render()
+        return (self._observe(), float(sum(rewards.values())), terminated, truncated,
+                self._info(rewards))
+
+    def _observe(self) -> np.ndarray:
+        return self.sim.observe(self._rows, self._obs)[0].copy()
+
+    def _info(self, rewards: dict[str, float] | None) -> dict[str, Any]:
+        ego = self.sim.ego[0]
+        t = ego[E_TIME]
+        return {
+            "rewards": rewards if rewards is not None else {},
+            "distance": float(ego[E_DIST]),
+            "mean_speed": float(ego[E_DIST] / t) if t > 0 else float(self.sim.veh[0, 0, V_V]),
+            "speed": float(self.sim.veh[0, 0, V_V]),
+            "time": float(t),
+            "collision": bool(ego[E_COLL]),
+            "off_road": bool(ego[E_OFF]),
+            "near_collision": bool(ego[E_NEAR]),
+            "lane": int(ego[E_LANE]),
+            "setpoint_lane": int(ego[E_SET]),
+            "rejections": int(self.sim.rejections[0]),
+        }
+
+    def render(self) -> np.ndarray | None:
+        """Top-down view: lanes, the truck as two bodies, cars, speed arrows, setpoint lane."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode="
+                            "'rgb_array' or 'human' to gymnasium.make")
+            return None
+        from truck_lanes.envs.rendering import Renderer  # lazy: pillow, display libraries
+
+        if self._renderer is None:
+            self._renderer = Renderer(human=self.render_mode == "human",
+                                      fps=self.metadata["render_fps"])
+        frame = self._renderer.draw(self.sim.scene(0))
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        """Close the render window, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class TruckHighwayEnv(TruckEnv):
+    """``TruckHighway-v0``: the 3-lane highway case (see :class:`TruckEnv`)."""
+
+    def __init__(self, agent: str = "agent2", render_mode: str | None = None,
+                 sim: SimParams | dict[str, Any] | None = None,
+                 reward: RewardParams | dict[str, Any] | None = None) -> None:
+        super().__init__("highway", agent, render_mode, sim, reward)
+
+
+class TruckOvertakeEnv(TruckEnv):
+    """``TruckOvertake-v0``: overtaking with oncoming traffic (see :class:`TruckEnv`)."""
+
+    def __init__(self, agent: str = "agent2", render_mode: str | None = None,
+                 sim: SimParams | dict[str, Any] | None = None,
+                 reward: RewardParams | dict[str, Any] | None = None) -> None:
+        super().__init__("overtake", agent, render_mode, sim, reward)

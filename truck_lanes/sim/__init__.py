@@ -1,0 +1,42 @@
+"""Traffic simulation: numpy physics, compiled with numba. Imports neither gymnasium nor torch.
+
+Modules:
+    params: frozen parameter dataclasses with units.
+    idm, mobil: longitudinal and lane-change driver models.
+    kinematics: bicycle model (cars) and tractor–semitrailer model (ego).
+    lateral: two-point visual steering controller.
+    trajectory: position-indexed desired-speed trajectories.
+    geometry: oriented-box collision tests.
+    scenario: highway and overtaking initial states with the rejection rule.
+    core: the batched kernels and :class:`BatchedSim`.
+"""
+
+from truck_lanes.sim.core import OBS_SIZE, BatchedSim, Scene
+from truck_lanes.sim.params import (
+    BodyParams,
+    IDMParams,
+    LateralParams,
+    MOBILParams,
+    ScenarioParams,
+    SimParams,
+    TrafficParams,
+    highway_scenario,
+    overtake_scenario,
+)
+from truck_lanes.sim.scenario import Scenario
+
+__all__ = [
+    "OBS_SIZE",
+    "BatchedSim",
+    "BodyParams",
+    "IDMParams",
+    "LateralParams",
+    "MOBILParams",
+    "Scenario",
+    "ScenarioParams",
+    "Scene",
+    "SimParams",
+    "TrafficParams",
+    "highway_scenario",
+    "overtake_scenario",
+]

@@ -1,0 +1,314 @@
+"""Parameters of the traffic simulation, as frozen dataclasses with units.
+
+Every value the paper leaves open (SPEC "D" choices) is a field here, never a literal buried in
+code. A truck differs from a car only by its :class:`BodyParams` instance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def _check(cond: bool, name: str, allowed: str, value: Any) -> None:
+    if not cond:
+        raise ValueError(f"{name}={value!r} is out of range: allowed {allowed}")
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Intelligent Driver Model (Treiber et al. 2000), paper Table III."""
+
+    d0: float = 2.0
+    """Minimum gap (jam distance) [m]."""
+    T: float = 1.6
+    """Safe time headway [s]."""
+    a: float = 0.7
+    """Maximal acceleration [m/s²]."""
+    b: float = 1.7
+    """Desired (comfortable) deceleration [m/s²]."""
+    delta: float = 4.0
+    """Acceleration exponent [-]."""
+    a_min: float = -9.0
+    """Physical braking limit; every acceleration is clipped to it, also for gap ≤ 0 [m/s²]."""
+
+    def __post_init__(self) -> None:
+        _check(self.d0 >= 0, "idm.d0", ">= 0", self.d0)
+        _check(self.T >= 0, "idm.T", ">= 0", self.T)
+        _check(self.a > 0, "idm.a", "> 0", self.a)
+        _check(self.b > 0, "idm.b", "> 0", self.b)
+        _check(self.delta > 0, "idm.delta", "> 0", self.delta)
+        _check(self.a_min < 0, "idm.a_min", "< 0", self.a_min)
+
+
+@dataclass(frozen=True)
+class MOBILParams:
+    """MOBIL lane-change model (Kesting et al. 2007), paper Table III."""
+
+    politeness: float = 0.0
+    """Politeness factor p [-]."""
+    a_th: float = 0.1
+    """Changing threshold [m/s²]."""
+    b_safe: float = 4.0
+    """Maximum safe deceleration imposed on the new follower [m/s²]."""
+
+    def __post_init__(self) -> None:
+        _check(self.politeness >= 0, "mobil.politeness", ">= 0", self.politeness)
+        _check(self.b_safe > 0, "mobil.b_safe", "> 0", self.b_safe)
+
+
+@dataclass(frozen=True)
+class BodyParams:
+    """Geometry of a vehicle: one rigid body, or a tractor plus a semitrailer.
+
+    Longitudinal offsets are measured along the body axis from the reference point of the
+    body: the rear axle for a car or tractor, the kingpin for a trailer.
+    """
+
+    wheelbase: float
+    """Front axle to rear axle [m]."""
+    front_overhang: float
+    """Front bumper ahead of the front axle [m]."""
+    rear_overhang: float
+    """Rear bumper behind the rear axle [m]."""
+    width: float
+    """Body width [m]."""
+    trailer_wheelbase: float = 0.0
+    """Kingpin to trailer axle; 0 means no trailer [m]."""
+    trailer_front: float = 0.0
+    """Trailer front ahead of the kingpin [m]."""
+    trailer_rear: float = 0.0
+    """Trailer rear behind the kingpin [m]."""
+
+    @property
+    def has_trailer(self) -> bool:
+        """Whether the vehicle tows a semitrailer."""
+        return self.trailer_wheelbase > 0.0
+
+    @property
+    def length(self) -> float:
+        """Bumper-to-bumper length when driving straight [m]."""
+        front = self.wheelbase + self.front_overhang
+        rear = self.trailer_rear if self.has_trailer else self.rear_overhang
+        return front + rear
+
+    @property
+    def front_from_rear_axle(self) -> float:
+        """Front bumper ahead of the (tractor) rear axle, straight [m]."""
+        return self.wheelbase + self.front_overhang
+
+    @property
+    def rear_from_rear_axle(self) -> float:
+        """Rear bumper behind the (tractor) rear axle, straight [m]; hitch on the rear axle."""
+        return self.trailer_rear if self.has_trailer else self.rear_overhang
+
+
+def truck_body() -> BodyParams:
+    """Truck-semitrailer of SPEC §1: 16.5 m, hitch on the tractor's rear axle."""
+    return BodyParams(
+        wheelbase=3.8,
+        front_overhang=1.4,
+        rear_overhang=0.8,
+        width=2.55,
+        trailer_wheelbase=7.7,
+        trailer_front=1.6,
+        trailer_rear=11.3,
+    )
+
+
+def car_body() -> BodyParams:
+    """Passenger car of SPEC §1: 4.8 m long, 1.8 m wide."""
+    return BodyParams(wheelbase=2.8, front_overhang=1.0, rear_overhang=1.0, width=1.8)
+
+
+@dataclass(frozen=True)
+class LateralParams:
+    """Two-point visual steering controller (Salvucci & Gray 2004) of the ego."""
+
+    k_far: float = 0.4
+    """Gain on the far-point angle rate [-]."""
+    k_near: float = 0.2
+    """Gain on the near-point angle rate [-]."""
+    k_int_ref: float = 0.5
+    """Gain on the near-point angle at ``v_ref`` [1/s]."""
+    k_int_exponent: float = -1.0
+    """Speed schedule k_I = k_int_ref·(v/v_ref)^exponent [-]."""
+    v_ref: float = 20.0
+    """Reference speed of the gain schedule [m/s]."""
+    v_sched_min: float = 5.0
+    """Speed below which the schedule is frozen, so k_I stays finite [m/s]."""
+    near_distance: float = 8.0
+    """Near point ahead of the front axle [m]."""
+    far_time: float = 1.5
+    """Far point ahead of the front axle, as a time at the current speed [s]."""
+    far_min: float = 15.0
+    """Minimum far-point distance [m]."""
+    max_steer: float = 0.5
+    """Steering-angle limit [rad]."""
+    max_steer_rate: float = 0.4
+    """Steering-rate limit [rad/s]."""
+    done_lateral_error: float = 0.1
+    """A lane change is complete once the front-axle lateral error stays below this [m]."""
+    done_heading_error: float = 0.01
+    """... and the tractor heading stays within this [rad]."""
+
+    def __post_init__(self) -> None:
+        _check(self.near_distance > 0, "lateral.near_distance", "> 0", self.near_distance)
+        _check(self.far_time > 0, "lateral.far_time", "> 0", self.far_time)
+        _check(self.max_steer > 0, "lateral.max_steer", "> 0", self.max_steer)
+        _check(self.max_steer_rate > 0, "lateral.max_steer_rate", "> 0", self.max_steer_rate)
+
+
+@dataclass(frozen=True)
+class TrafficParams:
+    """Speed trajectories of the surrounding cars (SPEC §2)."""
+
+    slow_range: tuple[float, float] = (16.7, 23.6)
+    """Desired-speed range of cars that start ahead of the ego [m/s]."""
+    fast_range: tuple[float, float] = (26.4, 33.3)
+    """Desired-speed range of cars that start behind the ego [m/s]."""
+    segment_range: tuple[float, float] = (50.0, 250.0)
+    """Length of a constant-speed segment of a trajectory [m]."""
+    ramp_length: float = 20.0
+    """A step between segments is a linear ramp over this distance [m]."""
+
+    def __post_init__(self) -> None:
+        for name in ("slow_range", "fast_range", "segment_range"):
+            lo, hi = getattr(self, name)
+            _check(0 <= lo <= hi, f"traffic.{name}", "0 <= low <= high", (lo, hi))
+        _check(self.segment_range[0] > 0, "traffic.segment_range", "low > 0", self.segment_range)
+        _check(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
+
+
+@dataclass(frozen=True)
+class ScenarioParams:
+    """Initial state and episode end of one scenario (SPEC §3).
+
+    ``kind`` is ``"highway"`` (3 lanes, one direction, 8 cars in a 200 m window) or
+    ``"overtake"`` (a right lane plus an oncoming left lane, one slow car ahead, two oncoming).
+    """
+
+    kind: str = "highway"
+    """``"highway"`` or ``"overtake"``."""
+    n_lanes: int = 3
+    """Number of lanes; lane 0 is the rightmost [-]."""
+    lane_width: float = 3.5
+    """Lane width [m]."""
+    ego_lane: int = 1
+    """Start lane of the ego [-]."""
+    ego_speed: float = 25.0
+    """Initial ego speed [m/s]."""
+    ego_max_speed: float = 25.0
+    """Maximum ego speed; also the IDM desired speed of the ego [m/s]."""
+    n_cars: int = 8
+    """Surrounding cars [-]."""
+    window: float = 200.0
+    """Longitudinal spread of the initial vehicle centres, centred on the ego [m]."""
+    min_gap: float = 25.0
+    """Minimum initial bumper-to-bumper gap within a lane, ego included [m]."""
+    d_max: float = 800.0
+    """Episode length: the episode is truncated once the ego has driven this far [m]."""
+    max_duration: float = 200.0
+    """Time limit: a policy that stops cannot stall an episode forever [s]."""
+    lead_gap: float = 50.0
+    """Overtaking: ego front bumper to the slow car's rear bumper [m]."""
+    oncoming_range: tuple[float, float] = (300.0, 1100.0)
+    """Overtaking: distance of the two oncoming cars ahead of the ego [m]."""
+    reject_decel: float = 9.0
+    """Rejection rule: braking available to a follower to match its leader's speed [m/s²]."""
+    max_rejections: int = 1000
+    """Give up (ValueError) after this many consecutive redraws [-]."""
+
+    def __post_init__(self) -> None:
+        _check(self.kind in ("highway", "overtake"), "scenario.kind", "'highway'|'overtake'",
+               self.kind)
+        _check(self.n_lanes >= 1, "scenario.n_lanes", ">= 1", self.n_lanes)
+        _check(0 <= self.ego_lane < self.n_lanes, "scenario.ego_lane",
+               f"0..{self.n_lanes - 1}", self.ego_lane)
+        _check(1 <= self.n_cars <= 8, "scenario.n_cars", "1..8 (the observation has 8 slots)",
+               self.n_cars)
+        _check(self.d_max > 0, "scenario.d_max", "> 0", self.d_max)
+        _check(self.max_duration > 0, "scenario.max_duration", "> 0", self.max_duration)
+        _check(0 < self.ego_speed <= self.ego_max_speed, "scenario.ego_speed",
+               f"(0, ego_max_speed={self.ego_max_speed}]", self.ego_speed)
+        if self.kind == "overtake":
+            _check(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
+            _check(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
+
+
+def highway_scenario(**overrides: Any) -> ScenarioParams:
+    """The paper's highway case (TruckHighway-v0)."""
+    return _replace(ScenarioParams(), overrides, "scenario")
+
+
+def overtake_scenario(**overrides: Any) -> ScenarioParams:
+    """The paper's overtaking case (TruckOvertake-v0); d_max = 1,200 m (SPEC §3, D)."""
+    base = ScenarioParams(kind="overtake", n_lanes=2, ego_lane=0, n_cars=3, d_max=1200.0,
+                          max_duration=300.0)
+    return _replace(base, overrides, "scenario")
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Everything the simulator needs, one frozen tree."""
+
+    scenario: ScenarioParams = field(default_factory=ScenarioParams)
+    idm: IDMParams = field(default_factory=IDMParams)
+    mobil: MOBILParams = field(default_factory=MOBILParams)
+    lateral: LateralParams = field(default_factory=LateralParams)
+    traffic: TrafficParams = field(default_factory=TrafficParams)
+    truck: BodyParams = field(default_factory=truck_body)
+    car: BodyParams = field(default_factory=car_body)
+    dt: float = 0.1
+    """Integration step [s]; SPEC §1 asks for 0.1 s or finer."""
+    decision_interval: float = 1.0
+    """Agent decision interval Δt [s] (paper)."""
+    near_distance: float = 4.8
+    """Near-collision threshold: bumper-to-bumper gap to a laterally overlapping vehicle [m]."""
+    obs_distance: float = 200.0
+    """Δs_max of the observation [m]."""
+    obs_speed: float = 33.3
+    """v_max normalising Δv in the observation [m/s]."""
+
+    def __post_init__(self) -> None:
+        _check(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
+        n = self.decision_interval / self.dt
+        _check(abs(n - round(n)) < 1e-9, "sim.decision_interval", "a multiple of dt",
+               self.decision_interval)
+
+    @property
+    def substeps(self) -> int:
+        """Integration steps per decision [-]."""
+        return round(self.decision_interval / self.dt)
+
+    def replace(self, **overrides: Any) -> SimParams:
+        """Return a copy with nested overrides, e.g. ``replace(idm={"T": 1.2})``.
+
+        Raises:
+            ValueError: an unknown field, naming it and the allowed fields.
+        """
+        kwargs: dict[str, Any] = {}
+        for key, value in overrides.items():
+            _known(self, key, "sim")
+            current = getattr(self, key)
+            if dataclasses.is_dataclass(current) and isinstance(value, dict):
+                kwargs[key] = _replace(current, value, key)
+            else:
+                kwargs[key] = value
+        return dataclasses.replace(self, **kwargs)
+
+
+def _known(obj: Any, key: str, where: str) -> None:
+    names = [f.name for f in dataclasses.fields(obj)]
+    if key not in names:
+        raise ValueError(f"unknown field {where}.{key!r}; allowed fields: {', '.join(names)}")
+
+
+def _replace(obj: T, overrides: dict[str, Any], where: str) -> T:
+    for key in overrides:
+        _known(obj, key, where)
+    fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return dataclasses.replace(obj, **fixed)  # type: ignore[type-var]

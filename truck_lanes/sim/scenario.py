@@ -1,0 +1,143 @@
+"""Initial states of the highway and overtaking cases (SPEC §3), with the rejection rule.
+
+Every random number of an episode comes from the one generator passed in, so an episode is
+fully defined by the seed of that generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from truck_lanes.sim.params import SimParams
+from truck_lanes.sim.trajectory import draw_trajectory
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """An initial state. Positions are vehicle centres; lanes are 0 = rightmost."""
+
+    ego_x: float
+    """Ego centre [m]."""
+    ego_lane: int
+    ego_speed: float
+    """[m/s]"""
+    car_x: np.ndarray
+    """Car centres [m]."""
+    car_lane: np.ndarray
+    car_dir: np.ndarray
+    """+1 with the ego, -1 oncoming."""
+    car_speed: np.ndarray
+    """Initial speeds, the trajectory's value at the start [m/s]."""
+    traj_starts: np.ndarray
+    """``(n_cars, K)``: travel position where each trajectory segment starts [m]."""
+    traj_speeds: np.ndarray
+    """``(n_cars, K)``: desired speed of each segment [m/s]."""
+    rejections: int = 0
+    """Initial states redrawn by the rejection rule before this one."""
+
+
+def _bumper_gap(x1: float, x2: float, len1: float, len2: float) -> float:
+    return abs(x1 - x2) - 0.5 * (len1 + len2)
+
+
+def unavoidable(sc: Scenario, params: SimParams) -> bool:
+    """Rejection rule (SPEC §3 D): a faster same-lane follower cannot match its leader.
+
+    ``gap < (v_f − v_l)² / (2·9) + d0`` for any same-lane, same-direction pair, ego included.
+    """
+    car_len, truck_len = params.car.length, params.truck.length
+    x = np.concatenate(([sc.ego_x], sc.car_x))
+    lane = np.concatenate(([sc.ego_lane], sc.car_lane))
+    d = np.concatenate(([1.0], sc.car_dir))
+    v = np.concatenate(([sc.ego_speed], sc.car_speed))
+    length = np.full(len(x), car_len)
+    length[0] = truck_len
+    decel, d0 = params.scenario.reject_decel, params.idm.d0
+    for i in range(len(x)):
+        for k in range(len(x)):
+            if i == k or lane[i] != lane[k] or d[i] != d[k]:
+                continue
+            # i follows k if k is ahead of i in their direction of travel.
+            if (x[k] - x[i]) * d[i] <= 0 or v[i] <= v[k]:
+                continue
+            gap = _bumper_gap(x[i], x[k], length[i], length[k])
+            if gap < (v[i] - v[k]) ** 2 / (2 * decel) + d0:
+                return True
+    return False
+
+
+def _highway(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
+    sc, tr = params.scenario, params.traffic
+    car_len, truck_len = params.car.length, params.truck.length
+    half = 0.5 * sc.window
+    xs: list[float] = []
+    lanes: list[int] = []
+    # Rejection sampling of positions; a full restart if the window runs out of room.
+    while len(xs) < sc.n_cars:
+        for _ in range(1000):
+            lane = int(rng.integers(0, sc.n_lanes))
+            x = float(rng.uniform(-half, half))
+            ok = lane != sc.ego_lane or _bumper_gap(x, 0.0, car_len, truck_len) >= sc.min_gap
+            ok = ok and all(
+                _bumper_gap(x, xo, car_len, car_len) >= sc.min_gap
+                for xo, lo in zip(xs, lanes, strict=True) if lo == lane)
+            if ok:
+                xs.append(x)
+                lanes.append(lane)
+                break
+        else:
+            xs.clear()
+            lanes.clear()
+    car_x = np.array(xs)
+    starts = np.empty((sc.n_cars, k))
+    speeds = np.empty((sc.n_cars, k))
+    for j in range(sc.n_cars):
+        rng_range = tr.slow_range if car_x[j] > 0.0 else tr.fast_range
+        starts[j], speeds[j] = draw_trajectory(rng, tr, rng_range, car_x[j], k)
+    return Scenario(
+        ego_x=0.0, ego_lane=sc.ego_lane, ego_speed=sc.ego_speed, car_x=car_x,
+        car_lane=np.array(lanes, dtype=np.int64), car_dir=np.ones(sc.n_cars),
+        car_speed=speeds[:, 0].copy(), traj_starts=starts, traj_speeds=speeds)
+
+
+def _overtake(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
+    sc, tr = params.scenario, params.traffic
+    car_len, truck_len = params.car.length, params.truck.length
+    ego_front = 0.5 * truck_len
+    lead_x = ego_front + sc.lead_gap + 0.5 * car_len
+    # Oncoming distances: ego front bumper to the oncoming car's front bumper.
+    lo, hi = sc.oncoming_range
+    while True:
+        d1, d2 = rng.uniform(lo, hi, size=2)
+        if abs(d1 - d2) - car_len >= sc.min_gap:
+            break
+    on_x = ego_front + np.array([d1, d2]) + 0.5 * car_len
+    car_x = np.array([lead_x, on_x[0], on_x[1]])
+    car_dir = np.array([1.0, -1.0, -1.0])
+    oncoming_lane = sc.n_lanes - 1
+    lanes = np.array([sc.ego_lane, oncoming_lane, oncoming_lane], dtype=np.int64)
+    starts = np.empty((3, k))
+    speeds = np.empty((3, k))
+    for j in range(3):
+        starts[j], speeds[j] = draw_trajectory(rng, tr, tr.slow_range, car_dir[j] * car_x[j], k)
+    return Scenario(
+        ego_x=0.0, ego_lane=sc.ego_lane, ego_speed=sc.ego_speed, car_x=car_x, car_lane=lanes,
+        car_dir=car_dir, car_speed=speeds[:, 0].copy(), traj_starts=starts, traj_speeds=speeds)
+
+
+def generate(rng: np.random.Generator, params: SimParams, n_segments: int) -> Scenario:
+    """Draw an initial state, redrawing those that start with an unavoidable collision.
+
+    Raises:
+        ValueError: more than ``scenario.max_rejections`` redraws in a row.
+    """
+    draw = _highway if params.scenario.kind == "highway" else _overtake
+    for rejections in range(params.scenario.max_rejections + 1):
+        sc = draw(rng, params, n_segments)
+        if not unavoidable(sc, params):
+            return Scenario(**{**sc.__dict__, "rejections": rejections})
+    raise ValueError(
+        f"scenario.max_rejections={params.scenario.max_rejections} exceeded: every initial "
+        "state drawn starts with an unavoidable collision; check the scenario parameters")
