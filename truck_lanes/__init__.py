@@ -1,8 +1,17 @@
 """truck_lanes: deep RL of lane-change and speed decisions for a truck-semitrailer.
 
 Importing the package registers ``TruckHighway-v0`` and ``TruckOvertake-v0`` with gymnasium.
+Registration names the entry points as strings, so it imports neither the envs nor anything
+above the simulator.
 """
 
-from truck_lanes import envs as envs  # registers the environments
+from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
+
+ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
+"""Gymnasium id per scenario."""
+
+for _scenario, _cls in (("highway", "TruckHighwayEnv"), ("overtake", "TruckOvertakeEnv")):
+    if ENV_IDS[_scenario] not in registry:  # idempotent across reloads
+        register(id=ENV_IDS[_scenario], entry_point=f"truck_lanes.envs.truck_env:{_cls}")

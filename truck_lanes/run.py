@@ -14,6 +14,7 @@ Outputs go to Hydra's run directory, ``outputs/<env>/<agent>-<net>/seed<k>/`` (m
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 from pathlib import Path
 
@@ -26,6 +27,23 @@ from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.training import TrainSummary, train_run
 
 log = logging.getLogger("truck_lanes.run")
+
+
+def _config_path() -> str:
+    """``pkg://truck_lanes.conf`` when installed (``pip install .`` or ``-e .``).
+
+    In a source checkout that is not installed, ``truck_lanes.conf`` does not exist (the
+    folder is the top-level ``conf/``, mapped by pyproject.toml), so use that folder.
+    """
+    try:
+        if importlib.util.find_spec("truck_lanes.conf") is not None:
+            return "pkg://truck_lanes.conf"
+    except ModuleNotFoundError:
+        pass
+    return str(Path(__file__).resolve().parent.parent / "conf")
+
+
+CONFIG_PATH = _config_path()
 
 cs = ConfigStore.instance()
 cs.store(name="run_schema", node=RunConfig)
@@ -47,7 +65,7 @@ def train(cfg: DictConfig | RunConfig, run_dir: str | Path | None = None) -> Tra
     return train_run(run_cfg, out_dir, printer=log.info)
 
 
-@hydra.main(version_base="1.3", config_path="pkg://truck_lanes.conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def main(cfg: DictConfig) -> float | None:
     """Hydra entry point; returns the last evaluation's p̃ (for sweepers)."""
     return train(cfg).last_performance_index

@@ -1,7 +1,6 @@
-"""Gymnasium environments of truck_lanes, registered on ``import truck_lanes``."""
+"""Gymnasium environments of truck_lanes (registered on ``import truck_lanes``)."""
 
-from gymnasium.envs.registration import register, registry
-
+from truck_lanes import ENV_IDS
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, episode_end
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
@@ -11,19 +10,6 @@ from truck_lanes.envs.truck_env import (
     TruckOvertakeEnv,
     make_sim_params,
 )
-
-ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
-
-
-def register_envs() -> None:
-    """Register both envs; idempotent, so re-imports and reloads do not warn."""
-    for env_id, cls in (("TruckHighway-v0", "TruckHighwayEnv"),
-                        ("TruckOvertake-v0", "TruckOvertakeEnv")):
-        if env_id not in registry:
-            register(id=env_id, entry_point=f"truck_lanes.envs.truck_env:{cls}")
-
-
-register_envs()
 
 __all__ = [
     "ACTION_NAMES",
@@ -37,5 +23,4 @@ __all__ = [
     "action_table",
     "episode_end",
     "make_sim_params",
-    "register_envs",
 ]

@@ -1,0 +1,130 @@
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import DQN
+from torch.nn import functional as F
+
+from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+
+from .stub_env import StubTruckEnv
+
+
+def make(net="cnn", **kw) -> DoubleDQN:
+    kw.setdefault("buffer_size", 5000)
+    kw.setdefault("seed", 0)
+    return DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs(net), **kw)
+
+
+def test_double_q_target_hand_computed():
+    rewards = th.tensor([[1.0], [0.5], [-10.0]])
+    dones = th.tensor([[0.0], [0.0], [1.0]])
+    q_online = th.tensor([[1.0, 3.0, 2.0], [5.0, 0.0, 1.0], [0.0, 0.0, 9.0]])
+    q_target = th.tensor([[10.0, 20.0, 30.0], [7.0, 8.0, 9.0], [1.0, 2.0, 3.0]])
+    y = DoubleDQN.double_q_target(rewards, dones, 0.99, q_online, q_target)
+    # argmax online = (1, 0, 2), evaluated by the target net: (20, 7, 3); crash: no bootstrap.
+    th.testing.assert_close(y, th.tensor([[1 + 0.99 * 20], [0.5 + 0.99 * 7], [-10.0]]))
+    # SB3's DQN target would be max over the target net instead: 30.7 and 9.41.
+    assert y[0, 0] != 1 + 0.99 * 30
+
+
+@pytest.mark.parametrize("net", ["cnn", "fcnn"])
+def test_loss_is_huber_on_double_q_targets_fused_or_not(net):
+    m = make(net, learning_starts=100)
+    m.learn(300)
+    th.manual_seed(5)
+    batch = m.replay_buffer.sample_tensors(32)
+    obs, act, nxt, done, rew = batch
+    with th.no_grad():
+        a_star = m.q_net(nxt).argmax(1, keepdim=True)
+        y = rew + 0.99 * (1 - done) * m.q_net_target(nxt).gather(1, a_star)
+    q = m.q_net(obs).gather(1, act)
+    td = (q - y).detach()
+    expected = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5).mean()
+    grads = []
+    for fuse in (True, False):
+        m._fuse = fuse
+        loss = m._loss(batch)
+        th.testing.assert_close(loss, expected)
+        m.policy.optimizer.zero_grad()
+        loss.backward()
+        grads.append([p.grad.clone() for p in m.q_net.parameters()])
+    for g1, g2 in zip(*grads, strict=True):
+        th.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-7)
+    th.testing.assert_close(F.smooth_l1_loss(q, y, beta=1.0), expected)
+
+
+def test_train_step_is_one_plain_rmsprop_step_without_clipping():
+    m = make("cnn", learning_starts=100)
+    m.learn(200)
+    opt = m.policy.optimizer
+    assert isinstance(opt, th.optim.RMSprop) and m.max_grad_norm is None
+    g = opt.param_groups[0]
+    assert (g["lr"], g["alpha"], g["eps"], g["momentum"], g["centered"]) == (
+        2.5e-4, 0.9, 1e-7, 0, False)
+    # Reproduce one update by hand: v = 0.9 v + 0.1 g², p -= lr·g / (sqrt(v) + eps).
+    before = [p.detach().clone() for p in m.q_net.parameters()]
+    v_before = [opt.state[p]["square_avg"].clone() for p in m.q_net.parameters()]
+    rng = th.get_rng_state()
+    batch = m.replay_buffer.sample_tensors(32)
+    loss = m._loss(batch)
+    grads = th.autograd.grad(loss, list(m.q_net.parameters()))
+    th.set_rng_state(rng)
+    m.train(gradient_steps=1, batch_size=32)
+    for p, p0, v0, gr in zip(m.q_net.parameters(), before, v_before, grads, strict=True):
+        v = 0.9 * v0 + 0.1 * gr**2
+        th.testing.assert_close(p.detach(), p0 - 2.5e-4 * gr / (v.sqrt() + 1e-7),
+                                rtol=1e-5, atol=1e-8)
+
+
+def test_epsilon_decays_over_absolute_steps_whatever_the_run_length():
+    m = make(exploration_steps=1000, learning_starts=10_000)
+    assert m.epsilon_at(0) == 1.0
+    assert m.epsilon_at(500) == pytest.approx(0.55)
+    assert m.epsilon_at(1000) == pytest.approx(0.1)
+    assert m.epsilon_at(10**7) == pytest.approx(0.1)
+    m.learn(300)
+    assert m.exploration_rate == pytest.approx(m.epsilon_at(300))
+    m.learn(200, reset_num_timesteps=False)  # a "resumed" call with a short total
+    assert m.num_timesteps == 500 and m.exploration_rate == pytest.approx(0.55)
+
+
+def test_target_net_is_copied_every_interval():
+    m = make(learning_starts=50, target_update_interval=100)
+    copies = []
+    original = m.update_target
+
+    def spy():
+        original()
+        copies.append(m.num_timesteps)
+        assert all(th.equal(p, q) for p, q in
+                   zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True))
+
+    m.update_target = spy
+    m.learn(350)
+    assert copies == [100, 200, 300]
+    # Between copies the online net moves on and the target does not.
+    assert not all(th.equal(p, q) for p, q in
+                   zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True))
+
+
+def test_greedy_path_equals_sb3_predict():
+    m = make(learning_starts=50)
+    m.learn(200)
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(50, 27)).astype(np.float32)
+    sb3, _ = DQN.predict(m, obs, deterministic=True)
+    assert np.array_equal(m.greedy_actions(obs), sb3)
+
+
+def test_save_load_round_trip_gives_same_actions(tmp_path):
+    m = make(learning_starts=50, exploration_steps=777)
+    m.learn(300)
+    m.save(tmp_path / "m.zip")
+    loaded = DoubleDQN.load(tmp_path / "m.zip")
+    assert type(loaded) is DoubleDQN
+    assert loaded.exploration_steps == 777 and loaded.max_grad_norm is None
+    assert loaded.replay_buffer_kwargs["drop_last_transition"] is True
+    obs = np.random.default_rng(1).uniform(-1, 1, size=(200, 27)).astype(np.float32)
+    assert np.array_equal(loaded.greedy_actions(obs), m.greedy_actions(obs))
+    for p, q in zip(m.policy.state_dict().values(), loaded.policy.state_dict().values(),
+                    strict=True):
+        assert th.equal(p, q)
