@@ -2,13 +2,14 @@
 # hyperparameters) is truck_lanes.agents.config.RunConfig, registered as `run_schema`.
 defaults:
   - run_schema
+  # Before the groups, so that an experiment can override hydra.run.dir and the like.
+  - _self_
   - agent: agent2
   - net: cnn
   - env: highway
   # The paper's run length for this agent/net pair (3M steps for Agent2-FCNN).
   - optional agent_net: ${agent}_${net}
   - experiment: null
-  - _self_
 
 hydra:
   job:

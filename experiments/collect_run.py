@@ -38,7 +38,7 @@ RUN_MODULE = "truck_lanes.run"
 _MODEL_STEPS = re.compile(r"^model_(\d+)\.zip$")
 _COPIED_HYDRA_FILES = ("config.yaml", "overrides.yaml")
 # Hydra overrides that only describe how a sweep was launched, not what a run computes.
-_LAUNCH_ONLY = ("hydra.mode=", "hydra/launcher=", "hydra.launcher.", "hydra.sweep.")
+_LAUNCH_ONLY = ("hydra/launcher=", "hydra.launcher.", "hydra.sweep.")
 
 
 def final_model(run_dir: Path) -> Path | None:
@@ -86,17 +86,25 @@ def reproduce_command(run_dir: Path) -> str:
     task = _load_yaml(run_dir / ".hydra" / "overrides.yaml")
     if task is None:
         task = recorded.get("task") or []
-    hydra_overrides = [str(o) for o in recorded.get("hydra") or []]
+    # Hydra records its own hydra.mode=RUN/MULTIRUN; it is no user choice.
+    hydra_overrides = [
+        str(o) for o in recorded.get("hydra") or [] if not str(o).startswith("hydra.mode=")
+    ]
     kept = [o for o in hydra_overrides if not o.startswith(_LAUNCH_ONLY)]
     launch = [o for o in hydra_overrides if o.startswith(_LAUNCH_ONLY)]
     words = ["python", "-m", RUN_MODULE, *(str(o) for o in task), *kept]
     lines = [
-        "# The command that made this run (from .hydra/overrides.yaml and .hydra/hydra.yaml);",
-        "# run it from the repository root. Training resumes if the run directory exists.",
+        "# The command that made this run (from .hydra/overrides.yaml and .hydra/hydra.yaml),",
+        "# to run from the repository root. Add resume=true to continue a run in place (the",
+        "# paper_* experiments set it).",
     ]
-    job = hydra_cfg.get("job", {}) or {}
-    if hydra_cfg.get("mode") == "MULTIRUN" or job.get("num") is not None:
-        lines.append(f"# It was job #{job.get('num', '?')} of a multirun sweep.")
+    num = (hydra_cfg.get("job", {}) or {}).get("num")
+    if hydra_cfg.get("mode") == "MULTIRUN":
+        where = f"job #{num}" if isinstance(num, int) else "a job"
+        lines.append(
+            f"# It was {where} of a multirun sweep; the command reruns just this job "
+            "(with -m, into the sweep's folder)."
+        )
     if launch:
         lines.append("# Launched with: " + " ".join(shlex.quote(o) for o in launch))
     lines.append(" ".join(shlex.quote(w) for w in words))

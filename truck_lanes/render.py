@@ -23,7 +23,7 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 
 from truck_lanes.envs import ENV_IDS, SCENARIOS
-from truck_lanes.envs.policies import Policy, make_policy
+from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -155,9 +155,24 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
     else:
         import imageio.v2 as iio2
 
-        iio2.mimwrite(path, frames, format="FFMPEG", fps=fps, codec="libx264", quality=8,
+        ims: list[Any] = list(frames)
+        iio2.mimwrite(path, ims, format="FFMPEG", fps=fps, codec="libx264", quality=8,
                       macro_block_size=16)
     return path
+
+
+def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
+    """A scripted policy by name, or a trained model from a ``.zip`` path.
+
+    Raises:
+        FileNotFoundError: A model path that does not exist.
+        ValueError: An unknown policy name, naming the allowed ones.
+    """
+    if spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists()):
+        from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
+
+        return load_policy(spec)
+    return make_policy(spec, scenario, agent, seed=seed)
 
 
 def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
@@ -169,7 +184,7 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     if cfg.env not in SCENARIOS:
         raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
     check_out(cfg.out)  # fail before running the episode
-    policy = make_policy(cfg.policy, cfg.env, cfg.agent, seed=cfg.seed)
+    policy = build_policy(cfg.policy, cfg.env, cfg.agent, seed=cfg.seed)
     frames, summary = record_episode(cfg.env, policy, seed=cfg.seed, max_steps=cfg.max_steps)
     return write_video(frames, cfg.out, cfg.fps), summary
 

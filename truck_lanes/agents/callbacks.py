@@ -220,12 +220,24 @@ class PaperEvalCallback(BaseCallback):
             self.best_score = max(self.best_score, score)
             self.last = EvalSummary(int(float(r["timesteps"])), score[1], score[0])
 
+    # SB3 calls on_step after env.step but before the transition is stored, the target and ε
+    # are updated and the gradient step is done. A checkpoint there would miss that work,
+    # so evaluate when step N is complete: at the start of the next rollout, or at the end.
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next_eval:
-            while self._next_eval <= self.num_timesteps:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        self._maybe_evaluate()
+
+    def _on_training_end(self) -> None:
+        self._maybe_evaluate()
+
+    def _maybe_evaluate(self) -> None:
+        n = self.model.num_timesteps
+        if n >= self._next_eval:
+            while self._next_eval <= n:
                 self._next_eval += self.eval_freq
             self.evaluate_now()
-        return True
 
     def evaluate_now(self) -> EvalSummary:
         """Evaluate the current model, log, append the csv row and checkpoint."""

@@ -11,6 +11,12 @@ Modules:
     core: the batched kernels and :class:`BatchedSim`.
 """
 
+from truck_lanes.sim._jit_cache import invalidate_stale_cache  # noqa: I001
+
+# numba's on-disk cache only notices edits to the file that defines a kernel, not to the
+# files of the functions it calls: drop the cache whenever any simulator source changed.
+invalidate_stale_cache()
+
 from truck_lanes.sim.core import OBS_SIZE, BatchedSim, Scene
 from truck_lanes.sim.params import (
     BodyParams,
