@@ -37,8 +37,14 @@ def env_steps_per_second(env_id: str, agent: str, steps: int, seed: int = 0) -> 
             env.reset()
             episodes += 1
     dt = time.perf_counter() - t0
-    return {"env": env_id, "agent": agent, "steps": steps, "episodes": episodes,
-            "seconds": dt, "steps_per_s": steps / dt}
+    return {
+        "env": env_id,
+        "agent": agent,
+        "steps": steps,
+        "episodes": episodes,
+        "seconds": dt,
+        "steps_per_s": steps / dt,
+    }
 
 
 def eval_wall_time(scenario: str, policy: str, n: int) -> dict:
@@ -50,9 +56,15 @@ def eval_wall_time(scenario: str, policy: str, n: int) -> dict:
     t1 = time.perf_counter()
     evaluate(make_policy(policy, scenario), scenario, n)
     cached = time.perf_counter() - t1
-    return {"scenario": scenario, "policy": policy, "n_episodes": n,
-            "seconds_with_reference": total, "seconds_reference_cached": cached,
-            "collision_free": r.collision_free, "performance_index": r.performance_index}
+    return {
+        "scenario": scenario,
+        "policy": policy,
+        "n_episodes": n,
+        "seconds_with_reference": total,
+        "seconds_reference_cached": cached,
+        "collision_free": r.collision_free,
+        "performance_index": r.performance_index,
+    }
 
 
 def main() -> None:
@@ -68,26 +80,45 @@ def main() -> None:
     env_steps_per_second("TruckHighway-v0", "agent2", 10)
     warmup = time.perf_counter() - t0
 
-    rows = [env_steps_per_second(e, a, args.steps)
-            for e in ("TruckHighway-v0", "TruckOvertake-v0") for a in ("agent1", "agent2")]
+    rows = [
+        env_steps_per_second(e, a, args.steps)
+        for e in ("TruckHighway-v0", "TruckOvertake-v0")
+        for a in ("agent1", "agent2")
+    ]
     for r in rows:
-        print(f"{r['env']:18s} {r['agent']}: {r['steps_per_s']:9,.0f} steps/s "
-              f"({r['steps']} random steps, {r['episodes']} resets)")
-    evals = [eval_wall_time(s, p, args.episodes)
-             for s in ("highway", "overtake") for p in ("reference", "stay")]
+        print(
+            f"{r['env']:18s} {r['agent']}: {r['steps_per_s']:9,.0f} steps/s "
+            f"({r['steps']} random steps, {r['episodes']} resets)"
+        )
+    evals = [
+        eval_wall_time(s, p, args.episodes)
+        for s in ("highway", "overtake")
+        for p in ("reference", "stay")
+    ]
     for e in evals:
-        print(f"evaluate {e['policy']:9s} on {e['scenario']:8s} x{e['n_episodes']}: "
-              f"{e['seconds_with_reference']:.2f} s (incl. the reference's own episodes), "
-              f"{e['seconds_reference_cached']:.2f} s with v̄_ref cached")
+        print(
+            f"evaluate {e['policy']:9s} on {e['scenario']:8s} x{e['n_episodes']}: "
+            f"{e['seconds_with_reference']:.2f} s (incl. the reference's own episodes), "
+            f"{e['seconds_reference_cached']:.2f} s with v̄_ref cached"
+        )
     print(f"(first-call warm-up incl. numba compile or cache load: {warmup:.1f} s)")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({
-            "command": "python benchmarks/bench_env.py " + " ".join(
-                f"--{k} {v}" for k, v in vars(args).items() if v is not None),
-            "machine": platform.processor() or platform.machine(), "python":
-            platform.python_version(), "numpy": np.__version__, "warmup_s": warmup,
-            "env_steps": rows, "evaluation": evals}, indent=2))
+        args.out.write_text(
+            json.dumps(
+                {
+                    "command": "python benchmarks/bench_env.py "
+                    + " ".join(f"--{k} {v}" for k, v in vars(args).items() if v is not None),
+                    "machine": platform.processor() or platform.machine(),
+                    "python": platform.python_version(),
+                    "numpy": np.__version__,
+                    "warmup_s": warmup,
+                    "env_steps": rows,
+                    "evaluation": evals,
+                },
+                indent=2,
+            )
+        )
         print(f"wrote {args.out}")
 
 

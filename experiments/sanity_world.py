@@ -32,28 +32,34 @@ def main() -> None:
         for name, agent in CASES:
             r = evaluate(make_policy(name, scenario, agent), scenario, args.episodes)
             ep = r.episodes
-            rows.append({
-                "scenario": scenario, "policy": r.policy, "episodes": r.n_episodes,
-                "collision_free_%": 100 * r.collision_free,
-                "collisions_%": 100 * float(np.mean(ep.collided)),
-                "off_road_%": 100 * float(np.mean(ep.off_road)),
-                "performance_index": r.performance_index,
-                "pi_exactly_1_%": 100 * float(np.mean(r.pi == 1.0)),
-                "mean_speed_m/s": r.mean_speed,
-                "near_collisions_per_episode": r.near_collisions,
-                "lane_change_share_%": 100 * sum(
-                    v for k, v in r.action_shares.items() if k in ("left", "right")),
-                "reference_collision_free_%": 100 * r.reference_collision_free,
-                "rejections_per_episode": float(np.mean(ep.rejections)),
-                "wall_s": r.wall_time,
-            })
+            rows.append(
+                {
+                    "scenario": scenario,
+                    "policy": r.policy,
+                    "episodes": r.n_episodes,
+                    "collision_free_%": 100 * r.collision_free,
+                    "collisions_%": 100 * float(np.mean(ep.collided)),
+                    "off_road_%": 100 * float(np.mean(ep.off_road)),
+                    "performance_index": r.performance_index,
+                    "pi_exactly_1_%": 100 * float(np.mean(r.pi == 1.0)),
+                    "mean_speed_m/s": r.mean_speed,
+                    "near_collisions_per_episode": r.near_collisions,
+                    "lane_change_share_%": 100
+                    * sum(v for k, v in r.action_shares.items() if k in ("left", "right")),
+                    "reference_collision_free_%": 100 * r.reference_collision_free,
+                    "rejections_per_episode": float(np.mean(ep.rejections)),
+                    "wall_s": r.wall_time,
+                }
+            )
             print(r.table())
     df = pd.DataFrame(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(args.out.with_suffix(".csv"), index=False)
     cmd = f"python experiments/sanity_world.py --episodes {args.episodes} --out {args.out}"
-    md = [f"# Sanity of the simulated world\n\nMade by `{cmd}`.\n",
-          df.drop(columns=["wall_s"]).to_markdown(index=False, floatfmt=".3f")]
+    md = [
+        f"# Sanity of the simulated world\n\nMade by `{cmd}`.\n",
+        df.drop(columns=["wall_s"]).to_markdown(index=False, floatfmt=".3f"),
+    ]
     args.out.with_suffix(".md").write_text("\n".join(md) + "\n")
     print(f"wrote {args.out.with_suffix('.csv')} and {args.out.with_suffix('.md')}")
 

@@ -27,10 +27,16 @@ def scene(
     v = np.array([c[2] for c in cars], dtype=float)
     want = np.array(desired if desired is not None else v, dtype=float)
     return Scenario(
-        ego_x=0.0, ego_lane=ego_lane, ego_speed=ego_speed, car_x=x,
+        ego_x=0.0,
+        ego_lane=ego_lane,
+        ego_speed=ego_speed,
+        car_x=x,
         car_lane=np.array([c[1] for c in cars], dtype=np.int64),
         car_dir=np.array(directions if directions is not None else np.ones(n), dtype=float),
-        car_speed=v, traj_starts=np.full((n, 1), -1e9), traj_speeds=want[:, None])
+        car_speed=v,
+        traj_starts=np.full((n, 1), -1e9),
+        traj_speeds=want[:, None],
+    )
 
 
 def sim_with(sc: Scenario, params: SimParams | None = None, n_slots: int = 8) -> BatchedSim:
@@ -47,8 +53,7 @@ ROWS = np.zeros(1, dtype=np.int64)
 
 def decide(sim: BatchedSim, lateral: int = 0, accel: float | None = None) -> None:
     """One decision: a setpoint change and IDM (``accel=None``) or a held acceleration."""
-    sim.command(ROWS, np.array([lateral]), np.array([accel or 0.0]),
-                np.array([accel is None]))
+    sim.command(ROWS, np.array([lateral]), np.array([accel or 0.0]), np.array([accel is None]))
 
 
 def fine_steps(sim: BatchedSim, seconds: float) -> list[tuple[np.ndarray, np.ndarray]]:

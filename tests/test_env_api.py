@@ -57,10 +57,13 @@ def test_same_seed_gives_bit_identical_rollouts(env_id: str, agent: str) -> None
 
 
 def test_same_seed_is_bit_identical_in_a_fresh_process() -> None:
-    code = ("import sys; sys.path.insert(0, 'tests'); from test_env_api import rollout_digest;"
-            "print(rollout_digest('TruckHighway-v0', 'agent2', 11))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.strip()
+    code = (
+        "import sys; sys.path.insert(0, 'tests'); from test_env_api import rollout_digest;"
+        "print(rollout_digest('TruckHighway-v0', 'agent2', 11))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert out == rollout_digest("TruckHighway-v0", "agent2", 11)
 
 

@@ -22,7 +22,7 @@ def env_with(cars: list[tuple[float, int, float]], agent: str = "agent2", **kw: 
 
 def test_off_road_lane_change_terminates_with_minus_10() -> None:
     env = env_with([(150.0, 0, 25.0)], agent="agent1")
-    _, r1, term, trunc, _ = env.step(1)  # left: lane 1 -> 2
+    _, _, term, trunc, _ = env.step(1)  # left: lane 1 -> 2
     assert not term and not trunc
     _, r, term, trunc, info = env.step(1)  # left again: lane 3 does not exist
     assert term and not trunc
@@ -40,8 +40,9 @@ def test_collision_terminates_with_minus_10() -> None:
     assert term and not trunc
     assert info["collision"] and not info["off_road"]
     assert info["rewards"]["collision"] == -10.0
-    assert r == pytest.approx(-10.0 + info["rewards"]["progress"]
-                              + info["rewards"]["near_collision"])
+    assert r == pytest.approx(
+        -10.0 + info["rewards"]["progress"] + info["rewards"]["near_collision"]
+    )
     with pytest.raises(RuntimeError, match="reset"):
         env.step(0)
 
@@ -56,8 +57,9 @@ def test_near_collision_costs_10_without_terminating() -> None:
     assert info["rewards"]["near_collision"] == -10.0
 
 
-@pytest.mark.parametrize(("env_id", "d_max"), [("TruckHighway-v0", 800.0),
-                                                ("TruckOvertake-v0", 1200.0)])
+@pytest.mark.parametrize(
+    ("env_id", "d_max"), [("TruckHighway-v0", 800.0), ("TruckOvertake-v0", 1200.0)]
+)
 def test_end_at_d_max_is_truncated_never_terminated(env_id: str, d_max: float) -> None:
     env = gym.make(env_id, agent="agent1")
     for seed in range(5):
@@ -77,11 +79,13 @@ def test_end_at_d_max_is_truncated_never_terminated(env_id: str, d_max: float) -
 def test_time_limit_truncates_a_stopped_truck() -> None:
     env = gym.make("TruckHighway-v0", agent="agent2", sim={"scenario": {"max_duration": 20.0}})
     env.reset(seed=0)
-    for step in range(1, 100):
+    steps = 0
+    while True:
         _, _, term, trunc, info = env.step(2)  # full brake, forever
+        steps += 1
         if term or trunc:
             break
-    assert trunc and not term and step == 20
+    assert trunc and not term and steps == 20
     assert info["speed"] == 0.0
 
 
@@ -104,8 +108,12 @@ def test_observation_of_a_hand_built_scene() -> None:
 def test_overtaking_observation_counts_the_oncoming_lane_and_signs_speeds() -> None:
     env = gym.make("TruckOvertake-v0", agent="agent2").unwrapped
     env.reset(seed=0)
-    sc = scene([(60.0, 0, 20.0), (400.0, 1, 20.0), (500.0, 1, 18.0)], ego_lane=0,
-               ego_speed=25.0, directions=[1.0, -1.0, -1.0])
+    sc = scene(
+        [(60.0, 0, 20.0), (400.0, 1, 20.0), (500.0, 1, 18.0)],
+        ego_lane=0,
+        ego_speed=25.0,
+        directions=[1.0, -1.0, -1.0],
+    )
     env.sim.load(0, sc)
     obs = env.sim.observe(np.zeros(1, dtype=np.int64))[0]
     assert obs[1] == 1.0 and obs[2] == 0.0  # the oncoming lane counts as a lane to the left
@@ -119,8 +127,13 @@ def test_info_carries_reward_terms_distance_speed_and_flags() -> None:
     env = gym.make("TruckHighway-v0", agent="agent1")
     env.reset(seed=2)
     _, r, _, _, info = env.step(0)
-    assert set(info["rewards"]) == {"progress", "collision", "off_road", "near_collision",
-                                    "lane_change"}
+    assert set(info["rewards"]) == {
+        "progress",
+        "collision",
+        "off_road",
+        "near_collision",
+        "lane_change",
+    }
     assert r == pytest.approx(sum(info["rewards"].values()))
     assert info["distance"] == pytest.approx(25.0 * info["rewards"]["progress"])
     for key in ("mean_speed", "speed", "collision", "off_road", "near_collision"):

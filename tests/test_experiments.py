@@ -439,3 +439,24 @@ def test_collect_cli_sweep_root_and_existing_destination(runs_root: Path, tmp_pa
     empty = run_script("collect_run.py", tmp_path / "nothing", dest_root)
     assert empty.returncode == 2
     assert "no evaluations.csv found" in empty.stderr
+
+
+def test_results_doc_embeds_the_generated_table_and_links_every_figure(
+    runs_root: Path, tmp_path: Path
+) -> None:
+    text = (REPO / "docs" / "results.md").read_text()
+    for name in aggregate.FIGURES:
+        assert f"(../results/figures/{name})" in text, name
+    doc = tmp_path / "results.md"
+    doc.write_text(text)
+    aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
+    generated = (tmp_path / "results" / "table2.md").read_text()
+    table = generated.split("\n\n", 1)[1].strip()
+    new = doc.read_text()
+    assert table in new
+    # Only the block between the markers changed.
+    assert new.split(aggregate.TABLE_BEGIN)[0] == text.split(aggregate.TABLE_BEGIN)[0]
+    assert new.split(aggregate.TABLE_END)[1] == text.split(aggregate.TABLE_END)[1]
+    # Regenerating is idempotent.
+    aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
+    assert doc.read_text() == new

@@ -10,8 +10,14 @@ import pytest
 FORBIDDEN = {
     # The package root imports gymnasium to register the envs, nothing else.
     "truck_lanes.sim": ["torch", "stable_baselines3", "hydra", "truck_lanes.envs", "PIL"],
-    "truck_lanes.envs": ["torch", "stable_baselines3", "hydra", "truck_lanes.agents",
-                         "matplotlib", "PIL"],
+    "truck_lanes.envs": [
+        "torch",
+        "stable_baselines3",
+        "hydra",
+        "truck_lanes.agents",
+        "matplotlib",
+        "PIL",
+    ],
     "truck_lanes": ["torch", "stable_baselines3", "hydra", "matplotlib"],
     "truck_lanes.agents": ["hydra", "truck_lanes.run", "matplotlib"],
 }
@@ -19,10 +25,13 @@ FORBIDDEN = {
 
 @pytest.mark.parametrize("module", sorted(FORBIDDEN))
 def test_layer_imports_nothing_above_it(module: str) -> None:
-    code = (f"import sys, {module}; bad = [m for m in {FORBIDDEN[module]!r} "
-            "if m in sys.modules]; print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.strip()
+    code = (
+        f"import sys, {module}; bad = [m for m in {FORBIDDEN[module]!r} "
+        "if m in sys.modules]; print(','.join(bad))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert out == "", f"{module} imports {out}"
 
 
@@ -32,8 +41,17 @@ def test_sim_sources_import_only_numpy_numba_and_the_standard_library() -> None:
 
     import truck_lanes.sim
 
-    allowed = {"numpy", "numba", "math", "dataclasses", "typing", "collections", "__future__",
-               "functools", "truck_lanes"}
+    allowed = {
+        "numpy",
+        "numba",
+        "math",
+        "dataclasses",
+        "typing",
+        "collections",
+        "__future__",
+        "functools",
+        "truck_lanes",
+    }
     for path in Path(truck_lanes.sim.__file__).parent.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             names = []

@@ -28,8 +28,9 @@ W = SimParams().scenario.lane_width
 
 
 def idm(v: float, v0: float, gap: float = 0.0, dv: float = 0.0, leader: bool = False) -> float:
-    return idm_acceleration(v, v0, gap, dv, leader, IDM.d0, IDM.T, IDM.a, IDM.b, IDM.delta,
-                            IDM.a_min)
+    return idm_acceleration(
+        v, v0, gap, dv, leader, IDM.d0, IDM.T, IDM.a, IDM.b, IDM.delta, IDM.a_min
+    )
 
 
 def test_idm_free_road_limits() -> None:

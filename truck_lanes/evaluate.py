@@ -86,24 +86,37 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     if cfg.env not in SCENARIOS:
         raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
     policy = build_policy(cfg.policy, cfg.env, cfg.agent)
-    result = evaluate(policy, cfg.env, cfg.n_episodes, seed_base=cfg.seed_base,
-                      progress=cfg.progress)
+    result = evaluate(
+        policy, cfg.env, cfg.n_episodes, seed_base=cfg.seed_base, progress=cfg.progress
+    )
     print(result.table())
     print("  p̃ histogram:")
     print(text_histogram(result))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"eval_{Path(result.policy).stem}_{cfg.env}"
-    row = {"policy": cfg.policy, "env": cfg.env, "agent": result.agent,
-           "n_episodes": cfg.n_episodes, "seed_base": cfg.seed_base,
-           "reference_collision_free": result.reference_collision_free, **result.as_row()}
+    row = {
+        "policy": cfg.policy,
+        "env": cfg.env,
+        "agent": result.agent,
+        "n_episodes": cfg.n_episodes,
+        "seed_base": cfg.seed_base,
+        "reference_collision_free": result.reference_collision_free,
+        **result.as_row(),
+    }
     pd.DataFrame([row]).to_csv(out / f"{stem}.csv", index=False)
     ep = result.episodes
-    pd.DataFrame({
-        "seed": ep.seeds, "distance": ep.distance, "mean_speed": ep.mean_speed,
-        "performance_index": result.pi, "collision": ep.collided, "off_road": ep.off_road,
-        "near_collisions": ep.near_collisions,
-    }).to_csv(out / f"{stem}_episodes.csv", index=False)
+    pd.DataFrame(
+        {
+            "seed": ep.seeds,
+            "distance": ep.distance,
+            "mean_speed": ep.mean_speed,
+            "performance_index": result.pi,
+            "collision": ep.collided,
+            "off_road": ep.off_road,
+            "near_collisions": ep.near_collisions,
+        }
+    ).to_csv(out / f"{stem}_episodes.csv", index=False)
     print(f"wrote {out / f'{stem}.csv'} and {out / f'{stem}_episodes.csv'}")
     return result
 
@@ -117,8 +130,12 @@ def main() -> None:
     """Console entry point; Hydra writes no run folder or log files for this command."""
     import sys
 
-    sys.argv += ["hydra.run.dir=.", "hydra.output_subdir=null", "hydra/job_logging=disabled",
-                 "hydra/hydra_logging=disabled"]
+    sys.argv += [
+        "hydra.run.dir=.",
+        "hydra.output_subdir=null",
+        "hydra/job_logging=disabled",
+        "hydra/hydra_logging=disabled",
+    ]
     _main()
 
 

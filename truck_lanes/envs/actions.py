@@ -6,8 +6,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from truck_lanes.sim.layout import E_COLL, E_DIST, E_OFF, E_TIME, P_DMAX
 from truck_lanes.sim.core import BatchedSim
+from truck_lanes.sim.layout import E_COLL, E_DIST, E_OFF, E_TIME, P_DMAX
 
 AGENTS = ("agent1", "agent2")
 

@@ -109,14 +109,15 @@ class EvalResult:
             f"  mean speed                 {self.mean_speed:7.2f} m/s",
             f"  near collisions / episode  {self.near_collisions:7.3f}",
             f"  reference collision-free   {100 * self.reference_collision_free:7.2f} %",
-            "  action shares              " + ", ".join(
-                f"{k} {100 * v:.2f}%" for k, v in self.action_shares.items()),
+            "  action shares              "
+            + ", ".join(f"{k} {100 * v:.2f}%" for k, v in self.action_shares.items()),
         ]
         return "\n".join(lines)
 
 
-def run_episodes(policy: Policy, params: SimParams, seeds: np.ndarray,
-                 progress: bool = False) -> EpisodeStats:
+def run_episodes(
+    policy: Policy, params: SimParams, seeds: np.ndarray, progress: bool = False
+) -> EpisodeStats:
     """Run one episode per seed with ``policy``, all in one batch, until each ends."""
     n = len(seeds)
     sim = BatchedSim(params, n)
@@ -133,27 +134,36 @@ def run_episodes(policy: Policy, params: SimParams, seeds: np.ndarray,
         obs = sim.observe(active)
         actions = np.asarray(policy.act(obs, sim, active), dtype=np.int64)
         if actions.shape != active.shape or actions.min() < 0 or actions.max() >= n_actions:
-            raise ValueError(f"policy {policy.name!r} returned invalid actions for "
-                             f"{policy.agent}: expected {active.size} values in 0..{n_actions - 1}")
+            raise ValueError(
+                f"policy {policy.name!r} returned invalid actions for "
+                f"{policy.agent}: expected {active.size} values in 0..{n_actions - 1}"
+            )
         counts += np.bincount(actions, minlength=n_actions)
         steps += active.size
-        sim.command(active, table.lateral[actions], table.accel[actions],
-                    table.use_idm[actions])
+        sim.command(active, table.lateral[actions], table.accel[actions], table.use_idm[actions])
         sim.advance(active)
         terminated, truncated = episode_end(sim, active)
         active = active[~(terminated | truncated)]
         if progress and sys.stderr.isatty():
-            print(f"\r  {n - active.size}/{n} episodes done, {time.perf_counter() - t0:.1f} s",
-                  end="", file=sys.stderr)
+            print(
+                f"\r  {n - active.size}/{n} episodes done, {time.perf_counter() - t0:.1f} s",
+                end="",
+                file=sys.stderr,
+            )
     if progress and sys.stderr.isatty():
         print(file=sys.stderr)
     ego = sim.ego
     return EpisodeStats(
-        seeds=np.asarray(seeds), distance=ego[:, E_DIST].copy(),
+        seeds=np.asarray(seeds),
+        distance=ego[:, E_DIST].copy(),
         mean_speed=ego[:, E_DIST] / np.maximum(ego[:, E_TIME], 1e-9),
-        collided=ego[:, E_COLL] != 0.0, off_road=ego[:, E_OFF] != 0.0,
-        near_collisions=ego[:, E_NEAR_COUNT].copy(), action_counts=counts, steps=steps,
-        rejections=sim.rejections.copy())
+        collided=ego[:, E_COLL] != 0.0,
+        off_road=ego[:, E_OFF] != 0.0,
+        near_collisions=ego[:, E_NEAR_COUNT].copy(),
+        action_counts=counts,
+        steps=steps,
+        rejections=sim.rejections.copy(),
+    )
 
 
 @functools.lru_cache(maxsize=16)
@@ -188,12 +198,20 @@ def evaluate(
     crashed = ep.collided | ep.off_road
     total = max(int(ep.action_counts.sum()), 1)
     return EvalResult(
-        policy=policy.name, scenario=scenario, agent=policy.agent, n_episodes=n_episodes,
-        collision_free=float(np.mean(~crashed)), performance_index=float(np.mean(pi)), pi=pi,
-        action_shares={name: float(c / total)
-                       for name, c in zip(ACTION_NAMES[policy.agent], ep.action_counts,
-                                          strict=True)},
+        policy=policy.name,
+        scenario=scenario,
+        agent=policy.agent,
+        n_episodes=n_episodes,
+        collision_free=float(np.mean(~crashed)),
+        performance_index=float(np.mean(pi)),
+        pi=pi,
+        action_shares={
+            name: float(c / total)
+            for name, c in zip(ACTION_NAMES[policy.agent], ep.action_counts, strict=True)
+        },
         reference_collision_free=float(np.mean(~(ref.collided | ref.off_road))),
         near_collisions=float(np.mean(ep.near_collisions)),
-        mean_speed=float(np.mean(ep.mean_speed)), wall_time=time.perf_counter() - t0,
-        episodes=ep)
+        mean_speed=float(np.mean(ep.mean_speed)),
+        wall_time=time.perf_counter() - t0,
+        episodes=ep,
+    )

@@ -91,8 +91,9 @@ def reference_for(scenario: str) -> ReferencePolicy:
     return ReferencePolicy(lane_changes=scenario == "highway")
 
 
-def make_policy(name: str, scenario: str = "highway", agent: str | None = None,
-                seed: int = 0) -> Policy:
+def make_policy(
+    name: str, scenario: str = "highway", agent: str | None = None, seed: int = 0
+) -> Policy:
     """A scripted policy by name: ``reference``, ``stay`` or ``random``.
 
     Raises:
@@ -104,5 +105,7 @@ def make_policy(name: str, scenario: str = "highway", agent: str | None = None,
         return StayPolicy()
     if name == "random":
         return RandomPolicy(agent or "agent2", seed)
-    raise ValueError(f"policy={name!r} is not allowed: choose one of {', '.join(SCRIPTED)} "
-                     "or a path to a trained model (.zip)")
+    raise ValueError(
+        f"policy={name!r} is not allowed: choose one of {', '.join(SCRIPTED)} "
+        "or a path to a trained model (.zip)"
+    )

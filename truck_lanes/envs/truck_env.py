@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -41,12 +41,14 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
         ValueError: an unknown scenario or override field, naming the allowed values.
     """
     if scenario not in SCENARIOS:
-        raise ValueError(f"scenario={scenario!r} is not allowed: choose one of "
-                         f"{', '.join(SCENARIOS)}")
+        raise ValueError(
+            f"scenario={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}"
+        )
     if isinstance(sim, SimParams):
         if sim.scenario.kind != scenario:
-            raise ValueError(f"sim.scenario.kind={sim.scenario.kind!r} does not match "
-                             f"scenario={scenario!r}")
+            raise ValueError(
+                f"sim.scenario.kind={sim.scenario.kind!r} does not match scenario={scenario!r}"
+            )
         return sim
     overrides = dict(sim or {})
     base_scenario = highway_scenario if scenario == "highway" else overtake_scenario
@@ -124,7 +126,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     - v0: initial release.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(
         self,
@@ -137,8 +139,10 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         if agent not in AGENTS:
             raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r} is not allowed: choose None or one "
-                             f"of {', '.join(self.metadata['render_modes'])}")
+            raise ValueError(
+                f"render_mode={render_mode!r} is not allowed: choose None or one "
+                f"of {', '.join(self.metadata['render_modes'])}"
+            )
         self.scenario = scenario
         self.agent = agent
         self.render_mode = render_mode
@@ -149,8 +153,10 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             names = {f.name for f in dataclasses.fields(RewardParams)}
             unknown = set(reward) - names
             if unknown:
-                raise ValueError(f"unknown field reward.{sorted(unknown)[0]!r}; allowed fields: "
-                                 f"{', '.join(sorted(names))}")
+                raise ValueError(
+                    f"unknown field reward.{sorted(unknown)[0]!r}; allowed fields: "
+                    f"{', '.join(sorted(names))}"
+                )
             reward = RewardParams(**reward)
         self.reward_params = reward
         self.action_names = ACTION_NAMES[agent]
@@ -162,8 +168,11 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         table = action_table(agent)
         # One preallocated command triple per action keeps step() free of allocations.
         self._commands = [
-            (table.lateral[a:a + 1].copy(), table.accel[a:a + 1].copy(),
-             table.use_idm[a:a + 1].copy())
+            (
+                table.lateral[a : a + 1].copy(),
+                table.accel[a : a + 1].copy(),
+                table.use_idm[a : a + 1].copy(),
+            )
             for a in range(len(self.action_names))
         ]
         self._needs_reset = True
@@ -180,23 +189,24 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             self.render()
         return self._observe(), self._info(None)
 
-    def step(
-        self, action: np.int64 | int
-    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply one decision and simulate one decision interval (1 s)."""
         if self._needs_reset:
-            raise RuntimeError("step() called before reset() or after the episode ended; "
-                               "call reset() first")
+            raise RuntimeError(
+                "step() called before reset() or after the episode ended; call reset() first"
+            )
         try:
             a = int(action)
-            valid = a == action and 0 <= a < self.action_space.n
+            valid = a == action and 0 <= a < len(self.action_names)
         except (TypeError, ValueError):
             valid = False
         if not valid:
             raise ValueError(
-                f"action={action!r} is not in the action space Discrete({self.action_space.n})"
-                f" of {self.agent}: allowed " +
-                ", ".join(f"{i} ({n})" for i, n in enumerate(self.action_names)))
+                f"action={action!r} is not in the action space "
+                f"Discrete({len(self.action_names)})"
+                f" of {self.agent}: allowed "
+                + ", ".join(f"{i} ({n})" for i, n in enumerate(self.action_names))
+            )
         sim, rows = self.sim, self._rows
         d_max = self.params.scenario.d_max
         d_before = min(sim.ego[0, E_DIST], d_max)
@@ -218,8 +228,13 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         self._needs_reset = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return (self._observe(), float(sum(rewards.values())), terminated, truncated,
-                self._info(rewards))
+        return (
+            self._observe(),
+            float(sum(rewards.values())),
+            terminated,
+            truncated,
+            self._info(rewards),
+        )
 
     def _observe(self) -> np.ndarray:
         return self.sim.observe(self._rows, self._obs)[0].copy()
@@ -244,14 +259,17 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     def render(self) -> np.ndarray | None:
         """Top-down view: lanes, the truck as two bodies, cars, speed arrows, setpoint lane."""
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode="
-                            "'rgb_array' or 'human' to gymnasium.make")
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode="
+                "'rgb_array' or 'human' to gymnasium.make"
+            )
             return None
         from truck_lanes.envs.rendering import Renderer  # lazy: pillow, display libraries
 
         if self._renderer is None:
-            self._renderer = Renderer(human=self.render_mode == "human",
-                                      fps=self.metadata["render_fps"])
+            self._renderer = Renderer(
+                human=self.render_mode == "human", fps=self.metadata["render_fps"]
+            )
         frame = self._renderer.draw(self.sim.scene(0))
         if self.render_mode == "human":
             self._renderer.show(frame)
@@ -268,16 +286,24 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
 class TruckHighwayEnv(TruckEnv):
     """``TruckHighway-v0``: the 3-lane highway case (see :class:`TruckEnv`)."""
 
-    def __init__(self, agent: str = "agent2", render_mode: str | None = None,
-                 sim: SimParams | dict[str, Any] | None = None,
-                 reward: RewardParams | dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        agent: str = "agent2",
+        render_mode: str | None = None,
+        sim: SimParams | dict[str, Any] | None = None,
+        reward: RewardParams | dict[str, Any] | None = None,
+    ) -> None:
         super().__init__("highway", agent, render_mode, sim, reward)
 
 
 class TruckOvertakeEnv(TruckEnv):
     """``TruckOvertake-v0``: overtaking with oncoming traffic (see :class:`TruckEnv`)."""
 
-    def __init__(self, agent: str = "agent2", render_mode: str | None = None,
-                 sim: SimParams | dict[str, Any] | None = None,
-                 reward: RewardParams | dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        agent: str = "agent2",
+        render_mode: str | None = None,
+        sim: SimParams | dict[str, Any] | None = None,
+        reward: RewardParams | dict[str, Any] | None = None,
+    ) -> None:
         super().__init__("overtake", agent, render_mode, sim, reward)

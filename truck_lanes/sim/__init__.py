@@ -11,12 +11,7 @@ Modules:
     core: the batched kernels and :class:`BatchedSim`.
 """
 
-from truck_lanes.sim._jit_cache import invalidate_stale_cache  # noqa: I001
-
-# numba's on-disk cache only notices edits to the file that defines a kernel, not to the
-# files of the functions it calls: drop the cache whenever any simulator source changed.
-invalidate_stale_cache()
-
+from truck_lanes.sim._jit_cache import invalidate_stale_cache
 from truck_lanes.sim.core import OBS_SIZE, BatchedSim, Scene
 from truck_lanes.sim.params import (
     BodyParams,
@@ -30,6 +25,11 @@ from truck_lanes.sim.params import (
     overtake_scenario,
 )
 from truck_lanes.sim.scenario import Scenario
+
+# numba's on-disk cache only notices edits to the file that defines a kernel, not to the
+# files of the functions it calls; the kernels load it at their first call, so drop it here
+# whenever any simulator source changed.
+invalidate_stale_cache()
 
 __all__ = [
     "OBS_SIZE",

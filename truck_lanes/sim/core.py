@@ -16,14 +16,72 @@ from truck_lanes.sim.geometry import boxes_overlap
 from truck_lanes.sim.kinematics import bicycle_step, semitrailer_step
 from truck_lanes.sim.lateral import integral_gain, two_point_steer_rate
 from truck_lanes.sim.layout import (
-    E_ACMD, E_COLL, E_COLL_WITH, E_COLS, E_DIST, E_DONE, E_IDM, E_LANE, E_LC, E_LC_TIME,
-    E_NEAR, E_NEAR_COUNT, E_OFF, E_PSI2, E_SET, E_STEER, E_TIME, E_X0,
-    P_AMIN, P_CAR_HL, P_CAR_HW, P_DONE_HEAD, P_DONE_LAT, P_DT, P_FAR_MIN, P_FAR_T, P_KF,
-    P_KI, P_KI_EXP, P_KI_VMIN, P_KI_VREF, P_KN, P_L1, P_L2, P_LANE_W, P_MAX_RATE,
-    P_MAX_STEER, P_NEAR_COLL, P_NEAR_PT, P_NLANES, P_NSUB, P_OBS_DS, P_OBS_DV, P_RAMP,
-    P_VMAX, V_ACC, V_ACTIVE, V_COLS, V_DIR, V_LANE, V_PSI, V_PTR, V_V, V_V0, V_X, V_Y,
-    car_idm, ego_extent, ego_idm_towards, front_axle, lane_of, neighbour_in_lane,
-    overlaps_lane, pack_params, trailer_box, tractor_box,
+    E_ACMD,
+    E_COLL,
+    E_COLL_WITH,
+    E_COLS,
+    E_DIST,
+    E_DONE,
+    E_IDM,
+    E_LANE,
+    E_LC,
+    E_LC_TIME,
+    E_NEAR,
+    E_NEAR_COUNT,
+    E_OFF,
+    E_PSI2,
+    E_SET,
+    E_STEER,
+    E_TIME,
+    E_X0,
+    P_AMIN,
+    P_CAR_HL,
+    P_CAR_HW,
+    P_DONE_HEAD,
+    P_DONE_LAT,
+    P_DT,
+    P_FAR_MIN,
+    P_FAR_T,
+    P_KF,
+    P_KI,
+    P_KI_EXP,
+    P_KI_VMIN,
+    P_KI_VREF,
+    P_KN,
+    P_L1,
+    P_L2,
+    P_LANE_W,
+    P_MAX_RATE,
+    P_MAX_STEER,
+    P_NEAR_COLL,
+    P_NEAR_PT,
+    P_NLANES,
+    P_NSUB,
+    P_OBS_DS,
+    P_OBS_DV,
+    P_RAMP,
+    P_VMAX,
+    V_ACC,
+    V_ACTIVE,
+    V_COLS,
+    V_DIR,
+    V_LANE,
+    V_PSI,
+    V_PTR,
+    V_V,
+    V_V0,
+    V_X,
+    V_Y,
+    car_idm,
+    ego_extent,
+    ego_idm_towards,
+    front_axle,
+    lane_of,
+    neighbour_in_lane,
+    overlaps_lane,
+    pack_params,
+    tractor_box,
+    trailer_box,
 )
 from truck_lanes.sim.mobil import mobil_decide
 from truck_lanes.sim.params import SimParams
@@ -35,8 +93,16 @@ N_OBS_VEHICLES = 8
 
 
 @njit(cache=True)
-def _car_leader(veh: np.ndarray, b: int, j: int, ego_rear: float, ego_front: float,
-                ego_lo: float, ego_hi: float, p: np.ndarray) -> tuple[bool, float, float]:
+def _car_leader(
+    veh: np.ndarray,
+    b: int,
+    j: int,
+    ego_rear: float,
+    ego_front: float,
+    ego_lo: float,
+    ego_hi: float,
+    p: np.ndarray,
+) -> tuple[bool, float, float]:
     """IDM leader of car ``j``: ``(found, gap, leader speed)``.
 
     The leader is the nearest vehicle ahead, in the car's direction of travel, whose body
@@ -64,14 +130,23 @@ def _car_leader(veh: np.ndarray, b: int, j: int, ego_rear: float, ego_front: flo
 
 
 @njit(cache=True)
-def _ego_idm(veh: np.ndarray, ego: np.ndarray, b: int, rear: float, front: float,
-             lo: float, hi: float, p: np.ndarray) -> float:
+def _ego_idm(
+    veh: np.ndarray,
+    ego: np.ndarray,
+    b: int,
+    rear: float,
+    front: float,
+    lo: float,
+    hi: float,
+    p: np.ndarray,
+) -> float:
     # Minimum over the leaders in every lane the body overlaps, plus the setpoint lane.
     centre = 0.5 * (rear + front)
     v0 = p[P_VMAX]
     setpoint = int(ego[b, E_SET])
-    acc = ego_idm_towards(veh, b, neighbour_in_lane(veh, b, setpoint, centre, True, -1),
-                          front, v0, p)
+    acc = ego_idm_towards(
+        veh, b, neighbour_in_lane(veh, b, setpoint, centre, True, -1), front, v0, p
+    )
     for lane in range(int(p[P_NLANES])):
         if lane != setpoint and overlaps_lane(lo, hi, lane, p):
             leader = neighbour_in_lane(veh, b, lane, centre, True, -1)
@@ -80,8 +155,14 @@ def _ego_idm(veh: np.ndarray, ego: np.ndarray, b: int, rear: float, front: float
 
 
 @njit(cache=True)
-def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.ndarray,
-            rows: np.ndarray, p: np.ndarray) -> None:
+def advance(
+    veh: np.ndarray,
+    ego: np.ndarray,
+    starts: np.ndarray,
+    speeds: np.ndarray,
+    rows: np.ndarray,
+    p: np.ndarray,
+) -> None:
     """Advance the given rows by one decision interval (``P_NSUB`` integration steps).
 
     The ego's commands (setpoint lane, IDM or fixed acceleration) must already be written
@@ -103,8 +184,9 @@ def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.nda
                 if veh[b, j, V_ACTIVE] == 0.0:
                     continue
                 d = veh[b, j, V_DIR]
-                v0, ptr = trajectory_speed(starts[b, j], speeds[b, j], d * veh[b, j, V_X],
-                                           int(veh[b, j, V_PTR]), p[P_RAMP])
+                v0, ptr = trajectory_speed(
+                    starts[b, j], speeds[b, j], d * veh[b, j, V_X], int(veh[b, j, V_PTR]), p[P_RAMP]
+                )
                 veh[b, j, V_PTR] = ptr
                 veh[b, j, V_V0] = v0
                 found, gap, v_l = _car_leader(veh, b, j, rear, front, lo, hi, p)
@@ -119,12 +201,13 @@ def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.nda
             v_e = veh[b, 0, V_V]
             psi1 = veh[b, 0, V_PSI]
             steer = ego[b, E_STEER]
-            xf, yf = front_axle(veh, b, p)
+            _, yf = front_axle(veh, b, p)
             y_set = ego[b, E_SET] * p[P_LANE_W]
             k_int = integral_gain(v_e, p[P_KI], p[P_KI_EXP], p[P_KI_VREF], p[P_KI_VMIN])
             far = max(p[P_FAR_MIN], p[P_FAR_T] * v_e)
-            rate = two_point_steer_rate(yf, psi1, v_e, steer, y_set, p[P_L1], p[P_KF], p[P_KN],
-                                        k_int, p[P_NEAR_PT], far)
+            rate = two_point_steer_rate(
+                yf, psi1, v_e, steer, y_set, p[P_L1], p[P_KF], p[P_KN], k_int, p[P_NEAR_PT], far
+            )
             rate = min(max(rate, -p[P_MAX_RATE]), p[P_MAX_RATE])
             steer = min(max(steer + rate * dt, -p[P_MAX_STEER]), p[P_MAX_STEER])
             ego[b, E_STEER] = steer
@@ -141,26 +224,34 @@ def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.nda
                 veh[b, j, V_V] = v_new
                 v_mid = 0.5 * (v + v_new)
                 if j == 0:
-                    x, y, p1, p2 = semitrailer_step(veh[b, 0, V_X], veh[b, 0, V_Y], psi1,
-                                                    ego[b, E_PSI2], v_mid, steer, p[P_L1],
-                                                    p[P_L2], dt)
+                    x, y, p1, p2 = semitrailer_step(
+                        veh[b, 0, V_X],
+                        veh[b, 0, V_Y],
+                        psi1,
+                        ego[b, E_PSI2],
+                        v_mid,
+                        steer,
+                        p[P_L1],
+                        p[P_L2],
+                        dt,
+                    )
                     veh[b, 0, V_X], veh[b, 0, V_Y], veh[b, 0, V_PSI] = x, y, p1
                     ego[b, E_PSI2] = p2
                 else:
                     # Cars keep their lanes: a bicycle with zero steering.
-                    x, y, _ = bicycle_step(veh[b, j, V_X], veh[b, j, V_Y], veh[b, j, V_PSI],
-                                           v_mid, 0.0, 1.0, dt)
+                    x, y, _ = bicycle_step(
+                        veh[b, j, V_X], veh[b, j, V_Y], veh[b, j, V_PSI], v_mid, 0.0, 1.0, dt
+                    )
                     veh[b, j, V_X], veh[b, j, V_Y] = x, y
             ego[b, E_TIME] += dt
             ego[b, E_LC_TIME] += dt
             ego[b, E_DIST] = veh[b, 0, V_X] - ego[b, E_X0]
 
             # Lane-change completion (SPEC §1): front-axle error and tractor heading.
-            xf, yf = front_axle(veh, b, p)
+            _, yf = front_axle(veh, b, p)
             ego[b, E_LANE] = lane_of(yf, p)
             if ego[b, E_LC] != 0.0:
-                if (abs(yf - y_set) < p[P_DONE_LAT]
-                        and abs(veh[b, 0, V_PSI]) < p[P_DONE_HEAD]):
+                if abs(yf - y_set) < p[P_DONE_LAT] and abs(veh[b, 0, V_PSI]) < p[P_DONE_HEAD]:
                     ego[b, E_LC] = 0.0
 
             # Collisions (oriented boxes) and near collisions (bumper gaps).
@@ -182,8 +273,9 @@ def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.nda
                         ego[b, E_NEAR] = 1.0
                 if abs(xj - centre) > reach:
                     continue
-                if (boxes_overlap(tx, ty, tpsi, thl, thw, xj, yj, 0.0, hl, hw)
-                        or boxes_overlap(lx, ly, lpsi, lhl, lhw, xj, yj, 0.0, hl, hw)):
+                if boxes_overlap(tx, ty, tpsi, thl, thw, xj, yj, 0.0, hl, hw) or boxes_overlap(
+                    lx, ly, lpsi, lhl, lhw, xj, yj, 0.0, hl, hw
+                ):
                     ego[b, E_COLL] = 1.0
                     ego[b, E_COLL_WITH] = j
                     ego[b, E_DONE] = 1.0
@@ -192,8 +284,14 @@ def advance(veh: np.ndarray, ego: np.ndarray, starts: np.ndarray, speeds: np.nda
 
 
 @njit(cache=True)
-def command(ego: np.ndarray, rows: np.ndarray, lateral: np.ndarray, accel: np.ndarray,
-            use_idm: np.ndarray, p: np.ndarray) -> None:
+def command(
+    ego: np.ndarray,
+    rows: np.ndarray,
+    lateral: np.ndarray,
+    accel: np.ndarray,
+    use_idm: np.ndarray,
+    p: np.ndarray,
+) -> None:
     """Apply one decision per row: setpoint change (±1, 0), and IDM or a fixed acceleration.
 
     A setpoint outside the road ends the episode at once as off-road (SPEC §4 D).
@@ -215,8 +313,9 @@ def command(ego: np.ndarray, rows: np.ndarray, lateral: np.ndarray, accel: np.nd
 
 
 @njit(cache=True)
-def observe(veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray,
-            out: np.ndarray) -> None:
+def observe(
+    veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray, out: np.ndarray
+) -> None:
     """Write the 27-float observation of SPEC §4 for each row into ``out``."""
     n = veh.shape[1]
     n_lanes = int(p[P_NLANES])
@@ -300,8 +399,10 @@ class BatchedSim:
         self.batch_size = batch_size
         sc = params.scenario
         self.n_slots = 1 + sc.n_cars
-        coverage = sc.max_duration * max(params.traffic.fast_range[1],
-                                         params.traffic.slow_range[1]) + sc.window
+        coverage = (
+            sc.max_duration * max(params.traffic.fast_range[1], params.traffic.slow_range[1])
+            + sc.window
+        )
         self.n_segments = n_segments(params.traffic, coverage)
         self.p = pack_params(params)
         self.veh = np.zeros((batch_size, self.n_slots, V_COLS))
@@ -327,7 +428,13 @@ class BatchedSim:
         # The ego's reference point is the tractor rear axle; Scenario gives its centre.
         rear_axle = sc.ego_x + 0.5 * (truck.rear_from_rear_axle - truck.front_from_rear_axle)
         veh[0, [V_X, V_Y, V_V, V_DIR, V_LANE, V_ACTIVE]] = (
-            rear_axle, sc.ego_lane * w, sc.ego_speed, 1.0, sc.ego_lane, 1.0)
+            rear_axle,
+            sc.ego_lane * w,
+            sc.ego_speed,
+            1.0,
+            sc.ego_lane,
+            1.0,
+        )
         n = len(sc.car_x)
         if n > self.n_slots - 1:
             raise ValueError(f"scenario has {n} cars; this sim holds {self.n_slots - 1}")
@@ -341,18 +448,19 @@ class BatchedSim:
             veh[1 + j, V_PSI] = 0.0 if sc.car_dir[j] > 0 else math.pi
             veh[1 + j, V_V0] = sc.car_speed[j]
         k = sc.traj_starts.shape[1] if n else 0
-        self.starts[row, 1:1 + n, :k] = sc.traj_starts
-        self.speeds[row, 1:1 + n, :k] = sc.traj_speeds
+        self.starts[row, 1 : 1 + n, :k] = sc.traj_starts
+        self.speeds[row, 1 : 1 + n, :k] = sc.traj_speeds
         if k < self.n_segments and n:
-            self.starts[row, 1:1 + n, k:] = np.inf
+            self.starts[row, 1 : 1 + n, k:] = np.inf
         ego[E_SET] = sc.ego_lane
         ego[E_LANE] = sc.ego_lane
         ego[E_X0] = rear_axle
         ego[E_IDM] = 1.0
         self.rejections[row] = sc.rejections
 
-    def command(self, rows: np.ndarray, lateral: np.ndarray, accel: np.ndarray,
-                use_idm: np.ndarray) -> None:
+    def command(
+        self, rows: np.ndarray, lateral: np.ndarray, accel: np.ndarray, use_idm: np.ndarray
+    ) -> None:
         """Apply one decision to each row (see :func:`command`)."""
         command(self.ego, rows, lateral, accel, use_idm, self.p)
 

@@ -15,8 +15,16 @@ def _project_radius(ux: float, uy: float, c: float, s: float, hl: float, hw: flo
 
 @njit(cache=True)
 def boxes_overlap(
-    x1: float, y1: float, psi1: float, hl1: float, hw1: float,
-    x2: float, y2: float, psi2: float, hl2: float, hw2: float,
+    x1: float,
+    y1: float,
+    psi1: float,
+    hl1: float,
+    hw1: float,
+    x2: float,
+    y2: float,
+    psi2: float,
+    hl2: float,
+    hw2: float,
 ) -> bool:
     """Whether two oriented boxes (centre, heading, half length, half width) intersect.
 

@@ -27,18 +27,69 @@ V_COLS = 10
 
 # Ego / episode columns.
 (
-    E_PSI2, E_STEER, E_SET, E_LC, E_ACMD, E_IDM, E_DIST, E_TIME, E_X0,
-    E_COLL, E_OFF, E_NEAR, E_DONE, E_LANE, E_LC_TIME, E_NEAR_COUNT, E_COLL_WITH,
+    E_PSI2,
+    E_STEER,
+    E_SET,
+    E_LC,
+    E_ACMD,
+    E_IDM,
+    E_DIST,
+    E_TIME,
+    E_X0,
+    E_COLL,
+    E_OFF,
+    E_NEAR,
+    E_DONE,
+    E_LANE,
+    E_LC_TIME,
+    E_NEAR_COUNT,
+    E_COLL_WITH,
 ) = range(17)
 E_COLS = 17
 
 # Packed parameters.
 (
-    P_D0, P_T, P_A, P_B, P_DELTA, P_AMIN, P_VMAX, P_LANE_W, P_NLANES,
-    P_L1, P_L2, P_TR_FRONT, P_TR_REAR, P_TL_FRONT, P_TL_REAR, P_TRUCK_HW, P_CAR_HL, P_CAR_HW,
-    P_KF, P_KN, P_KI, P_KI_EXP, P_KI_VREF, P_KI_VMIN, P_NEAR_PT, P_FAR_T, P_FAR_MIN,
-    P_MAX_STEER, P_MAX_RATE, P_DONE_LAT, P_DONE_HEAD, P_DT, P_NSUB, P_NEAR_COLL, P_RAMP,
-    P_POLITE, P_ATH, P_BSAFE, P_OBS_DS, P_OBS_DV, P_DMAX,
+    P_D0,
+    P_T,
+    P_A,
+    P_B,
+    P_DELTA,
+    P_AMIN,
+    P_VMAX,
+    P_LANE_W,
+    P_NLANES,
+    P_L1,
+    P_L2,
+    P_TR_FRONT,
+    P_TR_REAR,
+    P_TL_FRONT,
+    P_TL_REAR,
+    P_TRUCK_HW,
+    P_CAR_HL,
+    P_CAR_HW,
+    P_KF,
+    P_KN,
+    P_KI,
+    P_KI_EXP,
+    P_KI_VREF,
+    P_KI_VMIN,
+    P_NEAR_PT,
+    P_FAR_T,
+    P_FAR_MIN,
+    P_MAX_STEER,
+    P_MAX_RATE,
+    P_DONE_LAT,
+    P_DONE_HEAD,
+    P_DT,
+    P_NSUB,
+    P_NEAR_COLL,
+    P_RAMP,
+    P_POLITE,
+    P_ATH,
+    P_BSAFE,
+    P_OBS_DS,
+    P_OBS_DV,
+    P_DMAX,
 ) = range(41)
 P_COLS = 41
 
@@ -53,14 +104,16 @@ def pack_params(params: SimParams) -> np.ndarray:
     p[P_TR_FRONT], p[P_TR_REAR] = tr.wheelbase + tr.front_overhang, tr.rear_overhang
     p[P_TL_FRONT], p[P_TL_REAR] = tr.trailer_front, tr.trailer_rear
     p[P_TRUCK_HW], p[P_CAR_HL], p[P_CAR_HW] = tr.width / 2, car.length / 2, car.width / 2
-    p[P_KF], p[P_KN], p[P_KI], p[P_KI_EXP] = lat.k_far, lat.k_near, lat.k_int_ref, lat.k_int_exponent
+    p[P_KF], p[P_KN] = lat.k_far, lat.k_near
+    p[P_KI], p[P_KI_EXP] = lat.k_int_ref, lat.k_int_exponent
     p[P_KI_VREF], p[P_KI_VMIN] = lat.v_ref, lat.v_sched_min
     p[P_NEAR_PT], p[P_FAR_T], p[P_FAR_MIN] = lat.near_distance, lat.far_time, lat.far_min
     p[P_MAX_STEER], p[P_MAX_RATE] = lat.max_steer, lat.max_steer_rate
     p[P_DONE_LAT], p[P_DONE_HEAD] = lat.done_lateral_error, lat.done_heading_error
     p[P_DT], p[P_NSUB], p[P_NEAR_COLL] = params.dt, params.substeps, params.near_distance
     p[P_RAMP] = params.traffic.ramp_length
-    p[P_POLITE], p[P_ATH], p[P_BSAFE] = params.mobil.politeness, params.mobil.a_th, params.mobil.b_safe
+    m = params.mobil
+    p[P_POLITE], p[P_ATH], p[P_BSAFE] = m.politeness, m.a_th, m.b_safe
     p[P_OBS_DS], p[P_OBS_DV], p[P_DMAX] = params.obs_distance, params.obs_speed, s.d_max
     return p
 
@@ -71,8 +124,13 @@ def tractor_box(veh: np.ndarray, b: int, p: np.ndarray) -> tuple[float, float, f
     psi = veh[b, 0, V_PSI]
     off = 0.5 * (p[P_TR_FRONT] - p[P_TR_REAR])
     hl = 0.5 * (p[P_TR_FRONT] + p[P_TR_REAR])
-    return (veh[b, 0, V_X] + off * math.cos(psi), veh[b, 0, V_Y] + off * math.sin(psi), psi, hl,
-            p[P_TRUCK_HW])
+    return (
+        veh[b, 0, V_X] + off * math.cos(psi),
+        veh[b, 0, V_Y] + off * math.sin(psi),
+        psi,
+        hl,
+        p[P_TRUCK_HW],
+    )
 
 
 @njit(cache=True)
@@ -83,8 +141,13 @@ def trailer_box(
     psi = ego[b, E_PSI2]
     off = 0.5 * (p[P_TL_FRONT] - p[P_TL_REAR])
     hl = 0.5 * (p[P_TL_FRONT] + p[P_TL_REAR])
-    return (veh[b, 0, V_X] + off * math.cos(psi), veh[b, 0, V_Y] + off * math.sin(psi), psi, hl,
-            p[P_TRUCK_HW])
+    return (
+        veh[b, 0, V_X] + off * math.cos(psi),
+        veh[b, 0, V_Y] + off * math.sin(psi),
+        psi,
+        hl,
+        p[P_TRUCK_HW],
+    )
 
 
 @njit(cache=True)
@@ -111,7 +174,7 @@ def front_axle(veh: np.ndarray, b: int, p: np.ndarray) -> tuple[float, float]:
 @njit(cache=True)
 def lane_of(y: float, p: np.ndarray) -> int:
     """Index of the lane that holds lateral position ``y``, clipped to the road."""
-    lane = int(math.floor(y / p[P_LANE_W] + 0.5))
+    lane = math.floor(y / p[P_LANE_W] + 0.5)
     return min(max(lane, 0), int(p[P_NLANES]) - 1)
 
 
@@ -125,8 +188,9 @@ def overlaps_lane(lo: float, hi: float, lane: int, p: np.ndarray) -> bool:
 @njit(cache=True)
 def car_idm(v: float, v0: float, gap: float, dv: float, has_leader: bool, p: np.ndarray) -> float:
     """IDM acceleration with the packed parameters [m/s²]."""
-    return idm_acceleration(v, v0, gap, dv, has_leader, p[P_D0], p[P_T], p[P_A], p[P_B],
-                            p[P_DELTA], p[P_AMIN])
+    return idm_acceleration(
+        v, v0, gap, dv, has_leader, p[P_D0], p[P_T], p[P_A], p[P_B], p[P_DELTA], p[P_AMIN]
+    )
 
 
 @njit(cache=True)

@@ -33,8 +33,15 @@ from truck_lanes.sim.layout import (
 
 
 @njit(cache=True)
-def _follower_acc(veh: np.ndarray, b: int, f: int, leader_rear: float, leader_v: float,
-                  has_leader: bool, p: np.ndarray) -> float:
+def _follower_acc(
+    veh: np.ndarray,
+    b: int,
+    f: int,
+    leader_rear: float,
+    leader_v: float,
+    has_leader: bool,
+    p: np.ndarray,
+) -> float:
     v = veh[b, f, V_V]
     gap = leader_rear - (veh[b, f, V_X] + p[P_CAR_HL])
     return car_idm(v, veh[b, f, V_V0], gap, v - leader_v, has_leader, p)
@@ -82,8 +89,15 @@ def mobil_gain(
             return False, -1e9
         if pol != 0.0:
             ln = _car_leader_in_lane(veh, b, n, target)
-            a_n = _follower_acc(veh, b, n, veh[b, ln, V_X] - p[P_CAR_HL] if ln >= 0 else 0.0,
-                                veh[b, ln, V_V] if ln >= 0 else 0.0, ln >= 0, p)
+            a_n = _follower_acc(
+                veh,
+                b,
+                n,
+                veh[b, ln, V_X] - p[P_CAR_HL] if ln >= 0 else 0.0,
+                veh[b, ln, V_V] if ln >= 0 else 0.0,
+                ln >= 0,
+                p,
+            )
 
     # Old follower: loses the ego as its leader.
     a_o = 0.0
@@ -93,15 +107,22 @@ def mobil_gain(
         if o >= 0:
             a_o = _follower_acc(veh, b, o, rear, v_e, True, p)
             a_o_new = _follower_acc(
-                veh, b, o, veh[b, lead_now, V_X] - p[P_CAR_HL] if lead_now >= 0 else 0.0,
-                veh[b, lead_now, V_V] if lead_now >= 0 else 0.0, lead_now >= 0, p)
+                veh,
+                b,
+                o,
+                veh[b, lead_now, V_X] - p[P_CAR_HL] if lead_now >= 0 else 0.0,
+                veh[b, lead_now, V_V] if lead_now >= 0 else 0.0,
+                lead_now >= 0,
+                p,
+            )
     gain = a_e_new - a_e + pol * ((a_n_new - a_n) + (a_o_new - a_o))
     return True, gain
 
 
 @njit(cache=True)
-def mobil_decide(veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray,
-                 out: np.ndarray) -> None:
+def mobil_decide(
+    veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray, out: np.ndarray
+) -> None:
     """MOBIL's lateral command per row: +1 left, -1 right, 0 stay (written to ``out``)."""
     n_lanes = int(p[P_NLANES])
     for k in range(rows.shape[0]):
@@ -118,8 +139,11 @@ def mobil_decide(veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarr
             # Only lanes that carry the ego's direction of travel are candidates.
             has_oncoming = False
             for j in range(1, veh.shape[1]):
-                if (veh[b, j, V_ACTIVE] != 0.0 and veh[b, j, V_DIR] < 0.0
-                        and int(veh[b, j, V_LANE]) == target):
+                if (
+                    veh[b, j, V_ACTIVE] != 0.0
+                    and veh[b, j, V_DIR] < 0.0
+                    and int(veh[b, j, V_LANE]) == target
+                ):
                     has_oncoming = True
             if has_oncoming:
                 continue

@@ -223,17 +223,30 @@ class ScenarioParams:
     """Give up (ValueError) after this many consecutive redraws [-]."""
 
     def __post_init__(self) -> None:
-        _check(self.kind in ("highway", "overtake"), "scenario.kind", "'highway'|'overtake'",
-               self.kind)
+        _check(
+            self.kind in ("highway", "overtake"), "scenario.kind", "'highway'|'overtake'", self.kind
+        )
         _check(self.n_lanes >= 1, "scenario.n_lanes", ">= 1", self.n_lanes)
-        _check(0 <= self.ego_lane < self.n_lanes, "scenario.ego_lane",
-               f"0..{self.n_lanes - 1}", self.ego_lane)
-        _check(1 <= self.n_cars <= 8, "scenario.n_cars", "1..8 (the observation has 8 slots)",
-               self.n_cars)
+        _check(
+            0 <= self.ego_lane < self.n_lanes,
+            "scenario.ego_lane",
+            f"0..{self.n_lanes - 1}",
+            self.ego_lane,
+        )
+        _check(
+            1 <= self.n_cars <= 8,
+            "scenario.n_cars",
+            "1..8 (the observation has 8 slots)",
+            self.n_cars,
+        )
         _check(self.d_max > 0, "scenario.d_max", "> 0", self.d_max)
         _check(self.max_duration > 0, "scenario.max_duration", "> 0", self.max_duration)
-        _check(0 < self.ego_speed <= self.ego_max_speed, "scenario.ego_speed",
-               f"(0, ego_max_speed={self.ego_max_speed}]", self.ego_speed)
+        _check(
+            0 < self.ego_speed <= self.ego_max_speed,
+            "scenario.ego_speed",
+            f"(0, ego_max_speed={self.ego_max_speed}]",
+            self.ego_speed,
+        )
         if self.kind == "overtake":
             _check(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
             _check(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
@@ -246,8 +259,9 @@ def highway_scenario(**overrides: Any) -> ScenarioParams:
 
 def overtake_scenario(**overrides: Any) -> ScenarioParams:
     """The paper's overtaking case (TruckOvertake-v0); d_max = 1,200 m (SPEC §3, D)."""
-    base = ScenarioParams(kind="overtake", n_lanes=2, ego_lane=0, n_cars=3, d_max=1200.0,
-                          max_duration=300.0)
+    base = ScenarioParams(
+        kind="overtake", n_lanes=2, ego_lane=0, n_cars=3, d_max=1200.0, max_duration=300.0
+    )
     return _replace(base, overrides, "scenario")
 
 
@@ -276,8 +290,12 @@ class SimParams:
     def __post_init__(self) -> None:
         _check(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
         n = self.decision_interval / self.dt
-        _check(abs(n - round(n)) < 1e-9, "sim.decision_interval", "a multiple of dt",
-               self.decision_interval)
+        _check(
+            abs(n - round(n)) < 1e-9,
+            "sim.decision_interval",
+            "a multiple of dt",
+            self.decision_interval,
+        )
 
     @property
     def substeps(self) -> int:

@@ -82,7 +82,9 @@ def _highway(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
             ok = lane != sc.ego_lane or _bumper_gap(x, 0.0, car_len, truck_len) >= sc.min_gap
             ok = ok and all(
                 _bumper_gap(x, xo, car_len, car_len) >= sc.min_gap
-                for xo, lo in zip(xs, lanes, strict=True) if lo == lane)
+                for xo, lo in zip(xs, lanes, strict=True)
+                if lo == lane
+            )
             if ok:
                 xs.append(x)
                 lanes.append(lane)
@@ -97,9 +99,16 @@ def _highway(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
         rng_range = tr.slow_range if car_x[j] > 0.0 else tr.fast_range
         starts[j], speeds[j] = draw_trajectory(rng, tr, rng_range, car_x[j], k)
     return Scenario(
-        ego_x=0.0, ego_lane=sc.ego_lane, ego_speed=sc.ego_speed, car_x=car_x,
-        car_lane=np.array(lanes, dtype=np.int64), car_dir=np.ones(sc.n_cars),
-        car_speed=speeds[:, 0].copy(), traj_starts=starts, traj_speeds=speeds)
+        ego_x=0.0,
+        ego_lane=sc.ego_lane,
+        ego_speed=sc.ego_speed,
+        car_x=car_x,
+        car_lane=np.array(lanes, dtype=np.int64),
+        car_dir=np.ones(sc.n_cars),
+        car_speed=speeds[:, 0].copy(),
+        traj_starts=starts,
+        traj_speeds=speeds,
+    )
 
 
 def _overtake(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
@@ -123,8 +132,16 @@ def _overtake(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
     for j in range(3):
         starts[j], speeds[j] = draw_trajectory(rng, tr, tr.slow_range, car_dir[j] * car_x[j], k)
     return Scenario(
-        ego_x=0.0, ego_lane=sc.ego_lane, ego_speed=sc.ego_speed, car_x=car_x, car_lane=lanes,
-        car_dir=car_dir, car_speed=speeds[:, 0].copy(), traj_starts=starts, traj_speeds=speeds)
+        ego_x=0.0,
+        ego_lane=sc.ego_lane,
+        ego_speed=sc.ego_speed,
+        car_x=car_x,
+        car_lane=lanes,
+        car_dir=car_dir,
+        car_speed=speeds[:, 0].copy(),
+        traj_starts=starts,
+        traj_speeds=speeds,
+    )
 
 
 def generate(rng: np.random.Generator, params: SimParams, n_segments: int) -> Scenario:
@@ -140,4 +157,5 @@ def generate(rng: np.random.Generator, params: SimParams, n_segments: int) -> Sc
             return Scenario(**{**sc.__dict__, "rejections": rejections})
     raise ValueError(
         f"scenario.max_rejections={params.scenario.max_rejections} exceeded: every initial "
-        "state drawn starts with an unavoidable collision; check the scenario parameters")
+        "state drawn starts with an unavoidable collision; check the scenario parameters"
+    )

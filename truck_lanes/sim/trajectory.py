@@ -16,7 +16,7 @@ from truck_lanes.sim.params import TrafficParams
 
 def n_segments(traffic: TrafficParams, coverage: float) -> int:
     """Segments needed so that a trajectory covers ``coverage`` metres in the worst case."""
-    return int(math.ceil(coverage / traffic.segment_range[0])) + 1
+    return math.ceil(coverage / traffic.segment_range[0]) + 1
 
 
 def draw_trajectory(

@@ -10,9 +10,9 @@ defaults:
 partition: null
 # Account to charge (sbatch --account); null = your default account.
 account: null
-# Wall-clock limit per run [min] (sbatch --time). A 2M-step CNN run takes about 1.5-3 h and the
-# 3M-step Agent2-FCNN run about 3-6 h on one core of this project's dev machine (SPEC §9); the
-# limit leaves room for slower nodes.
+# Wall-clock limit per run [min] (sbatch --time). A 2M-step CNN run takes 1-2 h and the 3M-step
+# Agent2-FCNN run about 3 h on one core of the development machine (SPEC §9 rates); the limit
+# leaves room for slower nodes.
 timeout_min: 720
 # One core per run: training is single-threaded (SPEC §9).
 cpus_per_task: 1
@@ -26,5 +26,8 @@ array_parallelism: 20
 setup:
   - export OMP_NUM_THREADS=1
   - export MKL_NUM_THREADS=1
+# Requeues of a run that hits timeout_min. The paper experiments set resume: true, so a
+# requeued run continues from its last checkpoint; raise this (e.g. 3) on short partitions.
+max_num_timeout: 0
 # submitit's logs and pickles, per job; skipped by experiments/aggregate.py.
 submitit_folder: ${hydra.sweep.dir}/.submitit/%j

@@ -1,0 +1,169 @@
+"""End-to-end training speed of DoubleDQN against stock SB3 DQN (issue #3).
+
+Both run in this process, one after the other, on TruckHighway-v0 with Agent2, one thread,
+flushed denormals, one gradient step per env step, batch 32, the same network and RMSProp.
+Stock SB3 DQN is run as shipped (its max-over-target update, its predict path, its buffer and
+its default gradient clipping): that is the baseline the speed-up is measured against.
+
+Measured: training steps/s after ``learning_starts`` (the steady state of a 2M-step run), and
+the time of one full evaluation (1,000 episodes, greedy). A 2M-step run evaluates 40 times, so
+
+    projected run time = warm-up + (2M − warm-up) / train steps/s + 40 · evaluation time
+
+and "end-to-end steps/s" is 2M over that. For the FCNN the script also times single-thread
+sgemm on the net's own shapes, to say how close training comes to this core's matmul rate.
+
+Usage::
+
+    python benchmarks/bench_training.py                # CNN and FCNN, ~2 minutes
+    python benchmarks/bench_training.py --nets cnn --steps 6000
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+
+import truck_lanes  # noqa: F401
+from truck_lanes.agents import DoubleDQN, SB3Policy, net_policy_kwargs
+from truck_lanes.agents.dqn import RMSPROP_KWARGS
+from truck_lanes.envs.evaluation import evaluate
+
+PAPER_STEPS = 2_000_000
+PAPER_LEARNING_STARTS = 50_000
+PAPER_EVALS = 40
+
+
+class Timer(BaseCallback):
+    """Wall time between the first training step and the end."""
+
+    def __init__(self, start_at: int) -> None:
+        super().__init__()
+        self.start_at = start_at
+        self.t0: float | None = None
+        self.n0 = 0
+        self.t1 = 0.0
+        self.n1 = 0
+
+    def _on_step(self) -> bool:
+        if self.t0 is None and self.num_timesteps >= self.start_at:
+            self.t0, self.n0 = time.perf_counter(), self.num_timesteps
+        return True
+
+    def _on_training_end(self) -> None:
+        self.t1, self.n1 = time.perf_counter(), self.model.num_timesteps
+
+    @property
+    def steps_per_second(self) -> float:
+        assert self.t0 is not None
+        return (self.n1 - self.n0) / (self.t1 - self.t0)
+
+
+def common_kwargs(net: str, impl: str, learning_starts: int) -> dict[str, Any]:
+    pk = net_policy_kwargs(net, impl=impl)  # type: ignore[arg-type]
+    pk["optimizer_class"] = th.optim.RMSprop
+    pk["optimizer_kwargs"] = dict(RMSPROP_KWARGS)
+    return dict(policy_kwargs=pk, learning_rate=2.5e-4, buffer_size=100_000,
+                learning_starts=learning_starts, batch_size=32, gamma=0.99, train_freq=1,
+                gradient_steps=1, target_update_interval=30_000, seed=0, device="cpu")
+
+
+def make_env() -> gym.Env:
+    return gym.make("TruckHighway-v0", agent="agent2")
+
+
+def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float, Any]:
+    kw = common_kwargs(net, impl, warmup)
+    if kind == "double_dqn":
+        model: DQN = DoubleDQN(env=make_env(), exploration_steps=500_000, **kw)
+    else:
+        model = DQN("MlpPolicy", make_env(), exploration_fraction=0.25,
+                    exploration_final_eps=0.1, **kw)
+    timer = Timer(warmup + 1)
+    model.learn(warmup + steps, callback=timer)
+    return timer.steps_per_second, model
+
+
+def eval_time(model: DQN) -> float:
+    evaluate(SB3Policy(model), "highway", 1000)  # caches the reference driver's episodes
+    t0 = time.perf_counter()
+    evaluate(SB3Policy(model), "highway", 1000)
+    return time.perf_counter() - t0
+
+
+def projected(train_sps: float, warmup_sps: float, t_eval: float) -> float:
+    return (PAPER_LEARNING_STARTS / warmup_sps
+            + (PAPER_STEPS - PAPER_LEARNING_STARTS) / train_sps + PAPER_EVALS * t_eval)
+
+
+def warmup_sps(n: int = 5000) -> float:
+    m = DoubleDQN(env=make_env(), **common_kwargs("cnn", "linear", 10**9))
+    t0 = time.perf_counter()
+    m.learn(n)
+    return n / (time.perf_counter() - t0)
+
+
+def sgemm_gflops(rows: int = 32, reps: int = 3000) -> float:
+    """Single-thread matmul rate on the FCNN's big layer (rows×512 @ 512×512)."""
+    a, w = th.randn(rows, 512), th.randn(512, 512)
+    for _ in range(200):
+        a @ w
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ w
+    return 2 * rows * 512 * 512 * reps / (time.perf_counter() - t0) / 1e9
+
+
+def fcnn_flops_per_step(n_actions: int = 6, batch: int = 32) -> float:
+    """Multiply-add FLOPs per env step of DoubleDQN with the FCNN (see the module doc)."""
+    per_row = 2 * (27 * 512 + 512 * 512 + 512 * n_actions)
+    # online fwd (s) + online fwd (s', no grad) + target fwd (s') + backward ≈ 2 fwd
+    # (the first layer's input gradient is skipped, a small saving ignored here),
+    # plus the greedy action's forward on one row.
+    return per_row * (batch * 5 + 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--nets", nargs="+", default=["cnn", "fcnn"], choices=["cnn", "fcnn"])
+    ap.add_argument("--steps", type=int, default=0, help="timed steps (default per net)")
+    ap.add_argument("--warmup", type=int, default=1000, help="learning_starts of the bench")
+    ap.add_argument("--skip-stock", action="store_true")
+    args = ap.parse_args()
+    th.set_num_threads(1)
+    th.set_flush_denormal(True)
+    print(f"torch {th.__version__}, threads {th.get_num_threads()}, flush_denormal on")
+    w_sps = warmup_sps()
+    print(f"warm-up (random actions, no training): {w_sps:,.0f} steps/s")
+    for net in args.nets:
+        steps = args.steps or (8000 if net == "cnn" else 3000)
+        ours, model = run("double_dqn", net, "linear", steps, args.warmup)
+        t_eval = eval_time(model)
+        total = projected(ours, w_sps, t_eval)
+        print(f"\n[{net}] DoubleDQN: {ours:,.0f} train steps/s; evaluation (1000 episodes)"
+              f" {t_eval:.2f} s; projected 2M-step run {total / 60:.1f} min"
+              f" = {PAPER_STEPS / total:,.0f} end-to-end steps/s")
+        if not args.skip_stock:
+            impl = "conv1d" if net == "cnn" else "linear"
+            stock, smodel = run("stock", net, impl, max(steps // 3, 1500), args.warmup)
+            stock_total = projected(stock, w_sps, eval_time(smodel))
+            print(f"[{net}] stock SB3 DQN ({'Conv1d' if impl == 'conv1d' else 'MLP'}): "
+                  f"{stock:,.0f} train steps/s; projected 2M-step run {stock_total / 60:.1f} min"
+                  f"\n[{net}] speed-up: {ours / stock:.2f}x (training),"
+                  f" {stock_total / total:.2f}x (end to end)")
+        if net == "fcnn":
+            peak = sgemm_gflops()
+            achieved = fcnn_flops_per_step() * ours / 1e9
+            print(f"[fcnn] arithmetic: {fcnn_flops_per_step() / 1e6:.1f} MFLOP per step →"
+                  f" {achieved:.1f} GFLOP/s; single-thread sgemm (32×512·512×512):"
+                  f" {peak:.1f} GFLOP/s → {100 * achieved / peak:.0f}% of it")
+
+
+if __name__ == "__main__":
+    main()
