@@ -24,8 +24,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
-from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
 from truck_lanes.envs.truck_env import SCENARIOS
+from truck_lanes.policy_spec import build_policy
 
 
 @dataclass
@@ -48,22 +48,6 @@ class EvaluateConfig:
 
 _cs = ConfigStore.instance()
 _cs.store(name="evaluate_config", node=EvaluateConfig)
-
-
-def build_policy(spec: str, scenario: str, agent: str | None = None) -> Policy:
-    """A scripted policy by name, or a trained model from a ``.zip`` path.
-
-    Raises:
-        FileNotFoundError: a model path that does not exist.
-        ValueError: an unknown policy name.
-    """
-    if spec in SCRIPTED:
-        return make_policy(spec, scenario, agent)
-    if spec.endswith(".zip") or Path(spec).exists():
-        from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
-
-        return load_policy(spec)
-    return make_policy(spec, scenario, agent)  # raises with the allowed names
 
 
 def text_histogram(result: EvalResult, width: int = 40) -> str:

@@ -23,7 +23,8 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 
 from truck_lanes.envs import ENV_IDS, SCENARIOS
-from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
+from truck_lanes.envs.policies import Policy
+from truck_lanes.policy_spec import build_policy
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -46,16 +47,20 @@ class RenderConfig:
     """Frames per second of the video; one frame is one 1 s decision."""
     max_steps: int | None = None
     """Stop after this many decisions; ``None`` runs to the episode's end."""
-    defaults: list[Any] = field(default_factory=lambda: [
-        "_self_",
-        {"override hydra/job_logging": "disabled"},
-        {"override hydra/hydra_logging": "disabled"},
-    ])
-    hydra: Any = field(default_factory=lambda: {
-        "run": {"dir": "."},
-        "output_subdir": None,
-        "job": {"chdir": False},
-    })
+    defaults: list[Any] = field(
+        default_factory=lambda: [
+            "_self_",
+            {"override hydra/job_logging": "disabled"},
+            {"override hydra/hydra_logging": "disabled"},
+        ]
+    )
+    hydra: Any = field(
+        default_factory=lambda: {
+            "run": {"dir": "."},
+            "output_subdir": None,
+            "job": {"chdir": False},
+        }
+    )
 
 
 ConfigStore.instance().store(name="render", node=RenderConfig)
@@ -77,8 +82,9 @@ class EpisodeSummary:
     """Whether the episode ended by a lane change off the road."""
 
 
-def record_episode(scenario: str, policy: Policy, seed: int = 0, max_steps: int | None = None
-                   ) -> tuple[list[np.ndarray], EpisodeSummary]:
+def record_episode(
+    scenario: str, policy: Policy, seed: int = 0, max_steps: int | None = None
+) -> tuple[list[np.ndarray], EpisodeSummary]:
     """Run one episode of ``policy`` and draw a frame before the first and after each step.
 
     Args:
@@ -110,9 +116,13 @@ def record_episode(scenario: str, policy: Policy, seed: int = 0, max_steps: int 
             done = terminated or truncated
     finally:
         env.close()
-    summary = EpisodeSummary(steps=steps, distance=float(info["distance"]),
-                             mean_speed=float(info["mean_speed"]),
-                             collision=bool(info["collision"]), off_road=bool(info["off_road"]))
+    summary = EpisodeSummary(
+        steps=steps,
+        distance=float(info["distance"]),
+        mean_speed=float(info["mean_speed"]),
+        collision=bool(info["collision"]),
+        off_road=bool(info["off_road"]),
+    )
     return frames, summary  # type: ignore[return-value]
 
 
@@ -126,11 +136,14 @@ def check_out(out: str | Path) -> Path:
     path = Path(out)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
-        raise ValueError(f"out={str(out)!r} has an unsupported suffix: use one of "
-                         f"{', '.join(VIDEO_SUFFIXES)}")
+        raise ValueError(
+            f"out={str(out)!r} has an unsupported suffix: use one of {', '.join(VIDEO_SUFFIXES)}"
+        )
     if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise ImportError("writing .mp4 needs the imageio-ffmpeg package: "
-                          "pip install imageio-ffmpeg, or write a .gif instead")
+        raise ImportError(
+            "writing .mp4 needs the imageio-ffmpeg package: "
+            "pip install imageio-ffmpeg, or write a .gif instead"
+        )
     return path
 
 
@@ -156,23 +169,10 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
         import imageio.v2 as iio2
 
         ims: list[Any] = list(frames)
-        iio2.mimwrite(path, ims, format="FFMPEG", fps=fps, codec="libx264", quality=8,
-                      macro_block_size=16)
+        iio2.mimwrite(
+            path, ims, format="FFMPEG", fps=fps, codec="libx264", quality=8, macro_block_size=16
+        )
     return path
-
-
-def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
-    """A scripted policy by name, or a trained model from a ``.zip`` path.
-
-    Raises:
-        FileNotFoundError: A model path that does not exist.
-        ValueError: An unknown policy name, naming the allowed ones.
-    """
-    if spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists()):
-        from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
-
-        return load_policy(spec)
-    return make_policy(spec, scenario, agent, seed=seed)
 
 
 def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
@@ -193,9 +193,11 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
 def main(cfg: RenderConfig) -> None:
     """Hydra entry point (``truck-lanes-render``): see the module docstring."""
     path, s = render(cfg)
-    print(f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} steps, "
-          f"distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
-          f"collision {s.collision}" + (", off road" if s.off_road else ""))
+    print(
+        f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} steps, "
+        f"distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
+        f"collision {s.collision}" + (", off road" if s.off_road else "")
+    )
 
 
 if __name__ == "__main__":

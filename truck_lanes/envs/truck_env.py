@@ -126,7 +126,8 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     - v0: initial release.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    # One frame per 1 s decision: 2 fps plays the human window at twice real time.
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 2}
 
     def __init__(
         self,

@@ -501,7 +501,6 @@ class BatchedSim:
             boxes.append(box)
             kinds.append(kind)
             vels.append((v * math.cos(box[2]), v * math.sin(box[2])))
-        oncoming = set()
         for j in range(1, self.n_slots):
             if veh[row, j, V_ACTIVE] == 0.0:
                 continue
@@ -509,9 +508,8 @@ class BatchedSim:
             boxes.append((veh[row, j, V_X], veh[row, j, V_Y], 0.0, p[P_CAR_HL], p[P_CAR_HW]))
             kinds.append("car" if d > 0 else "oncoming")
             vels.append((d * veh[row, j, V_V], 0.0))
-            if d < 0:
-                oncoming.add(int(veh[row, j, V_LANE]))
         rear, front, _, _ = ego_extent(veh, self.ego, row, p)
+        sc = self.params.scenario
         return Scene(
             boxes=np.array(boxes, dtype=float),
             kinds=tuple(kinds),
@@ -520,7 +518,8 @@ class BatchedSim:
             lane_width=self.params.scenario.lane_width,
             setpoint_y=float(self.ego[row, E_SET] * p[P_LANE_W]),
             ego_x=float(0.5 * (rear + front)),
-            oncoming_lanes=tuple(sorted(oncoming)),
+            # The overtaking case's left lane carries oncoming traffic, with cars or without.
+            oncoming_lanes=(sc.n_lanes - 1,) if sc.kind == "overtake" else (),
             time=float(self.ego[row, E_TIME]),
             distance=float(self.ego[row, E_DIST]),
         )
