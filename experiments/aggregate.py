@@ -17,9 +17,10 @@ of the repository. From it the script writes, under ``--out``:
   collision-free fraction and of p̃ (paper Figs. 4, 5, 8, 9), the final p̃ histograms of the CNN
   agents (Fig. 6) and their action shares during training (Fig. 7).
 
-The same run found under two roots (e.g. ``multirun/`` and its copy in ``results/runs/``) counts
-once: the copy with the most evaluation steps wins, then the first root given. This script reads
-results only; the ``truck_lanes`` package never imports it.
+Runs of the ``smoke`` experiment are left out (``--exclude-experiment``). The same run found
+under two roots (e.g. ``multirun/`` and its copy in ``results/runs/``) counts once: the copy
+with the most evaluation steps wins, then the first root given. This script reads results
+only; the ``truck_lanes`` package never imports it.
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ from run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ROOTS = (REPO / "results" / "runs", REPO / "multirun", REPO / "outputs")
 """Where runs are looked for when no root is given."""
+DEFAULT_EXCLUDED = ("smoke",)
+"""Experiments whose runs never enter the results (``experiment_name`` of the run config)."""
 
 ID_COLUMNS = ("env", "agent", "net", "seed")
 VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -87,11 +90,15 @@ def variant_label(agent: str, net: str) -> str:
     return f"{agent.capitalize()}-{net.upper()}"
 
 
-def load_evaluations(roots: Sequence[Path]) -> pd.DataFrame:
+def load_evaluations(
+    roots: Sequence[Path], exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED
+) -> pd.DataFrame:
     """Read every run's evaluations.csv below ``roots`` into one long DataFrame.
 
     Args:
         roots: Folders searched recursively for run directories, in order of preference.
+        exclude_experiments: Runs whose config names one of these experiments are skipped
+            (by default the ``smoke`` test runs, which would otherwise count as seeds).
 
     Returns:
         One row per evaluation, columns ``env, agent, net, seed, timesteps, <metrics...>,
@@ -102,6 +109,7 @@ def load_evaluations(roots: Sequence[Path]) -> pd.DataFrame:
         NoRunsError: If no run directory with a non-empty evaluations.csv is found.
     """
     roots = [Path(r) for r in roots]
+    excluded = set(exclude_experiments)
     chosen: dict[tuple[str, str, str, int], tuple[int, int, pd.DataFrame, Path]] = {}
     for root_rank, root in enumerate(roots):
         for run_dir in find_run_dirs([root]):
@@ -109,6 +117,8 @@ def load_evaluations(roots: Sequence[Path]) -> pd.DataFrame:
                 info = read_run_info(run_dir)
             except ValueError as err:
                 warnings.warn(f"skipping {run_dir}: {err}", stacklevel=2)
+                continue
+            if info.experiment in excluded:
                 continue
             frame = pd.read_csv(run_dir / EVALUATIONS_CSV)
             if frame.empty or "timesteps" not in frame.columns:
@@ -132,7 +142,8 @@ def load_evaluations(roots: Sequence[Path]) -> pd.DataFrame:
     if not chosen:
         where = ", ".join(str(r) for r in roots) or "(no roots given)"
         raise NoRunsError(
-            f"no {EVALUATIONS_CSV} found under {where}. Train first (docs/sweeps.md) or pass "
+            f"no {EVALUATIONS_CSV} found under {where} (runs of the experiments "
+            f"{sorted(excluded)} are left out). Train first (docs/sweeps.md) or pass "
             "the folders holding the run directories as arguments."
         )
     data = pd.concat([chosen[k][2] for k in sorted(chosen)], ignore_index=True)
@@ -557,6 +568,7 @@ def aggregate(
     band: str = "minmax",
     figures: bool = True,
     update_docs: Path | None = None,
+    exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED,
 ) -> pd.DataFrame:
     """Regenerate every output from the run directories below ``roots``.
 
@@ -567,6 +579,7 @@ def aggregate(
         band: ``"minmax"`` or ``"std"``, the band drawn around the mean over seeds.
         figures: Whether to draw the figures.
         update_docs: A markdown file whose table2 block is replaced by the new table.
+        exclude_experiments: Experiments whose runs are left out (default: ``smoke``).
 
     Returns:
         The Table II DataFrame.
@@ -574,7 +587,7 @@ def aggregate(
     Raises:
         NoRunsError: If no evaluations.csv is found.
     """
-    data = load_evaluations(roots)
+    data = load_evaluations(roots, exclude_experiments)
     out.mkdir(parents=True, exist_ok=True)
     table = table2(data)
     n_runs = data["run_dir"].nunique()
@@ -609,6 +622,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
     parser.add_argument(
+        "--exclude-experiment",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="leave out runs of this experiment (repeatable; default: smoke; '' = none)",
+    )
+    parser.add_argument(
         "--update-docs",
         type=Path,
         default=None,
@@ -629,6 +649,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             band=args.band,
             figures=not args.no_figures,
             update_docs=args.update_docs,
+            exclude_experiments=[e for e in (args.exclude_experiment or DEFAULT_EXCLUDED) if e],
         )
     except NoRunsError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -4,8 +4,8 @@ Shared by ``aggregate.py`` and ``collect_run.py``. A run directory is any folder
 ``evaluations.csv`` (docs/CONTRACTS.md). Its variant is read, in this order, from
 
 1. ``.hydra/hydra.yaml`` (``hydra.runtime.choices`` of the ``env``/``agent``/``net`` groups),
-2. ``.hydra/config.yaml`` (the ``seed`` field, and ``env``/``agent``/``net`` nodes, given as a
-   string or as a mapping with a ``name`` or ``id`` field),
+2. ``.hydra/config.yaml`` (the ``seed`` and ``experiment_name`` fields, and ``env``/``agent``/
+   ``net`` nodes, given as a string or as a mapping with a ``name`` or ``id`` field),
 3. the directory names of the contract layout ``.../<env>/<agent>-<net>/seed<k>``.
 
 The first source that names a field wins; later sources fill only the gaps. This module never
@@ -43,6 +43,8 @@ class RunInfo:
         agent: ``"agent1"`` or ``"agent2"``.
         net: ``"cnn"`` or ``"fcnn"``.
         seed: Training seed.
+        experiment: The Hydra experiment the run came from (``experiment_name`` of its config,
+            e.g. ``"paper_highway"`` or ``"smoke"``), or ``None`` when not recorded.
     """
 
     path: Path
@@ -50,6 +52,7 @@ class RunInfo:
     agent: str
     net: str
     seed: int
+    experiment: str | None = None
 
     @property
     def variant(self) -> str:
@@ -138,6 +141,9 @@ def _from_config_yaml(run_dir: Path) -> dict[str, Any]:
     seed = data.get("seed")
     if isinstance(seed, int) and not isinstance(seed, bool):
         out["seed"] = seed
+    experiment = data.get("experiment_name")
+    if isinstance(experiment, str) and "${" not in experiment:
+        out["experiment"] = experiment
     return out
 
 
@@ -185,4 +191,5 @@ def read_run_info(run_dir: Path) -> RunInfo:
         agent=str(info["agent"]).lower(),
         net=str(info["net"]).lower(),
         seed=int(info["seed"]),
+        experiment=info.get("experiment"),
     )

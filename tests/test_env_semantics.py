@@ -5,12 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from scenes import scene
 
 import truck_lanes  # noqa: F401
 from truck_lanes.envs import TruckEnv
 from truck_lanes.sim import SimParams
 from truck_lanes.sim.scenario import unavoidable
+
+from .scenes import scene
 
 
 def env_with(cars: list[tuple[float, int, float]], agent: str = "agent2", **kw: object) -> TruckEnv:

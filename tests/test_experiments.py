@@ -43,6 +43,7 @@ def write_run(
     performance_index: list[float],
     hydra_files: bool = True,
     final_hist_bin: int = 40,
+    experiment: str = "paper_highway",
 ) -> Path:
     """Write a run directory with the contract's files and the given evaluation numbers."""
     run_dir.mkdir(parents=True)
@@ -72,7 +73,13 @@ def write_run(
         hydra_dir.mkdir()
         overrides = [f"env={env}", f"agent={agent}", f"net={net}", f"seed={seed}"]
         (hydra_dir / "config.yaml").write_text(
-            yaml.safe_dump({"seed": seed, "env": {"id": f"Truck{env.capitalize()}-v0"}})
+            yaml.safe_dump(
+                {
+                    "seed": seed,
+                    "env": {"id": f"Truck{env.capitalize()}-v0"},
+                    "experiment_name": experiment,
+                }
+            )
         )
         (hydra_dir / "overrides.yaml").write_text(yaml.safe_dump(overrides))
         hydra_yaml = {
@@ -362,6 +369,32 @@ def test_overtake_runs_fill_their_cells(runs_root: Path, tmp_path: Path) -> None
     md = aggregate.table2_markdown(table, n_runs=5)
     line = next(r for r in md.splitlines() if r.startswith("| Agent1-CNN |"))
     assert "| 1.050 | 1.06 | 1 | 100k |" in line
+
+
+def test_smoke_runs_are_left_out_by_default(runs_root: Path, tmp_path: Path) -> None:
+    smoke = tmp_path / "outputs"
+    write_run(
+        smoke / "highway" / "agent1-fcnn" / "seed0",
+        env="highway",
+        agent="agent1",
+        net="fcnn",
+        seed=0,
+        steps=[1000, 2000],
+        collision_free=[0.1, 0.2],
+        performance_index=[0.5, 0.6],
+        experiment="smoke",
+    )
+    table = aggregate.table2(aggregate.load_evaluations([runs_root, smoke]))
+    assert cell(table, "highway", "agent1", "fcnn")["n_seeds"] == 0
+    with pytest.raises(aggregate.NoRunsError):
+        aggregate.load_evaluations([smoke])
+    table = aggregate.table2(aggregate.load_evaluations([smoke], exclude_experiments=()))
+    assert cell(table, "highway", "agent1", "fcnn")["n_seeds"] == 1
+    proc = run_script(
+        "aggregate.py", smoke, "--out", tmp_path / "o", "--no-figures", "--exclude-experiment", ""
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "o" / "table2.md").is_file()
 
 
 def test_empty_root_fails_clearly(tmp_path: Path) -> None:

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scenes import ROWS, decide, fine_steps, scene, sim_with
 
 from truck_lanes.sim import SimParams
 from truck_lanes.sim.idm import idm_acceleration
@@ -22,6 +21,8 @@ from truck_lanes.sim.layout import (
     front_axle,
 )
 from truck_lanes.sim.mobil import mobil_gain
+
+from .scenes import ROWS, decide, fine_steps, scene, sim_with
 
 IDM = SimParams().idm
 W = SimParams().scenario.lane_width

@@ -38,6 +38,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
+from truck_lanes.agents.manual import ManualQNet, UnsupportedNet, rmsprop_step
 
 RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
 """Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
@@ -96,7 +97,11 @@ class DoubleDQN(DQN):
         verbose: SB3 verbosity.
         seed: seed of SB3's generators.
         device: torch device.
-        fuse_next_forward: one online forward over ``cat(s, s')``; None = decide by size.
+        fuse_next_forward: one online forward over ``cat(s, s')`` in the autograd path;
+            None = decide by size.
+        manual_grad: compute forward and backward passes by hand
+            (:mod:`truck_lanes.agents.manual`; the same gradients, far fewer ops); None = when
+            the network is supported, False = always autograd.
         _init_setup_model: SB3's constructor contract (load passes False).
     """
 
@@ -131,6 +136,7 @@ class DoubleDQN(DQN):
         seed: int | None = None,
         device: th.device | str = "auto",
         fuse_next_forward: bool | None = None,
+        manual_grad: bool | None = None,
         _init_setup_model: bool = True,
     ) -> None:
         if exploration_steps <= 0:
@@ -174,6 +180,7 @@ class DoubleDQN(DQN):
         )
         self.exploration_steps = exploration_steps
         self.fuse_next_forward = fuse_next_forward
+        self.manual_grad = manual_grad
         if _init_setup_model:
             self._setup_model()
 
@@ -184,6 +191,15 @@ class DoubleDQN(DQN):
         n_params = sum(p.numel() for p in self.q_net.parameters())
         fuse = self.fuse_next_forward
         self._fuse = bool(n_params < FUSE_MAX_PARAMS) if fuse is None else bool(fuse)
+        self._m_online: ManualQNet | None = None
+        self._m_target: ManualQNet | None = None
+        if getattr(self, "manual_grad", None) is not False:
+            try:
+                self._m_online = ManualQNet(self.q_net)
+                self._m_target = ManualQNet(self.q_net_target)
+            except UnsupportedNet:
+                if self.manual_grad:
+                    raise
         self.exploration_rate = self.epsilon_at(self.num_timesteps)
 
     def _online(self, obs: th.Tensor) -> th.Tensor:
@@ -228,7 +244,8 @@ class DoubleDQN(DQN):
         x = th.as_tensor(obs, dtype=th.float32, device=self.device)
         if x.dim() == 1:
             x = x.unsqueeze(0)
-        return self._online(x).argmax(dim=1).cpu().numpy()
+        q = self._m_online.q_values(x) if self._m_online is not None else self._online(x)
+        return q.argmax(dim=1).cpu().numpy()
 
     def _sample_action(
         self,
@@ -290,6 +307,30 @@ class DoubleDQN(DQN):
         # Huber with δ = 1 is the paper's clipping of the TD error to [−1, 1].
         return F.smooth_l1_loss(q_taken, target, beta=1.0)
 
+    def _manual_update(self, batch: TensorBatch) -> th.Tensor:
+        """One update with hand-written gradients (same maths as ``_loss`` + backward)."""
+        assert self._m_online is not None and self._m_target is not None
+        obs, actions, next_obs, dones, rewards = batch
+        b = obs.shape[0]
+        # One forward over cat(s, s'); the backward pass only touches the s rows.
+        q_all, cache = self._m_online.forward(th.cat((obs, next_obs)))
+        q, next_q_online = q_all[:b], q_all[b:]
+        next_q_target = self._m_target.q_values(next_obs)
+        target = self.double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
+        q_taken = q.gather(1, actions)
+        # d(mean Huber_δ=1)/dq = clip(td, −1, 1) / B: the paper's error clipping.
+        dq = th.zeros_like(q).scatter_(1, actions, (q_taken - target).clamp_(-1.0, 1.0) / b)
+        grads = self._m_online.backward(cache, dq)
+        params = self._m_online.params
+        if self.max_grad_norm is not None:
+            norm = th.linalg.vector_norm(th.stack(th._foreach_norm(grads)))
+            th._foreach_mul_(grads, (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        if not rmsprop_step(self.policy.optimizer, params, grads):
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+            self.policy.optimizer.step()
+        return F.smooth_l1_loss(q_taken, target, beta=1.0)
+
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """Do ``gradient_steps`` Double DQN updates on uniform mini-batches."""
         self._update_learning_rate(self.policy.optimizer)
@@ -302,7 +343,11 @@ class DoubleDQN(DQN):
         optimizer = self.policy.optimizer
         loss = th.zeros(())
         for _ in range(gradient_steps):
-            loss = self._loss(sample(batch_size))
+            batch = sample(batch_size)
+            if self._m_online is not None:
+                loss = self._manual_update(batch)
+                continue
+            loss = self._loss(batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.max_grad_norm is not None:
@@ -313,4 +358,4 @@ class DoubleDQN(DQN):
         self.logger.record("train/loss", loss.item())
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_fuse"]
+        return [*super()._excluded_save_params(), "_fuse", "_m_online", "_m_target"]
