@@ -38,7 +38,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
-from truck_lanes.agents.manual import ManualQNet, UnsupportedNet, rmsprop_step
+from truck_lanes.agents.manual import FlatParams, ManualQNet, UnsupportedNet, rmsprop_step
 
 RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
 """Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
@@ -197,6 +197,7 @@ class DoubleDQN(DQN):
             try:
                 self._m_online = ManualQNet(self.q_net)
                 self._m_target = ManualQNet(self.q_net_target)
+                self._flat = FlatParams(self._m_online.params)
             except UnsupportedNet:
                 if self.manual_grad:
                     raise
@@ -320,13 +321,12 @@ class DoubleDQN(DQN):
         q_taken = q.gather(1, actions)
         # d(mean Huber_δ=1)/dq = clip(td, −1, 1) / B: the paper's error clipping.
         dq = th.zeros_like(q).scatter_(1, actions, (q_taken - target).clamp_(-1.0, 1.0) / b)
-        grads = self._m_online.backward(cache, dq)
-        params = self._m_online.params
-        if self.max_grad_norm is not None:
-            norm = th.linalg.vector_norm(th.stack(th._foreach_norm(grads)))
-            th._foreach_mul_(grads, (self.max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
-        if not rmsprop_step(self.policy.optimizer, params, grads):
-            for p, g in zip(params, grads, strict=True):
+        flat = self._flat
+        grad = flat.cat(self._m_online.backward(cache, dq))
+        if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
+            grad.mul_((self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0))
+        if not rmsprop_step(self.policy.optimizer, flat, grad):
+            for p, g in zip(flat.params, flat.views(grad), strict=True):
                 p.grad = g
             self.policy.optimizer.step()
         return F.smooth_l1_loss(q_taken, target, beta=1.0)
@@ -358,4 +358,4 @@ class DoubleDQN(DQN):
         self.logger.record("train/loss", loss.item())
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_fuse", "_m_online", "_m_target"]
+        return [*super()._excluded_save_params(), "_fuse", "_m_online", "_m_target", "_flat"]

@@ -35,7 +35,7 @@ class Cache(NamedTuple):
 
     x: th.Tensor
     conv: tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor] | None
-    """(vehicle inputs (N·8, 3), h1 (N·8, F1), h2 (N·8, F2), argmax (N, F2)) for the CNN."""
+    """(vehicle inputs (N·8, 3), h1 (N·8, F1), h2 (N·8, F2), pooled (N, F2)) for the CNN."""
     acts: list[th.Tensor]
     """The input of each head Linear; entries after the first are post-ReLU."""
 
@@ -83,9 +83,9 @@ class ManualQNet:
             v = x[:, N_EGO:].reshape(n * self.n_vehicles, N_VEHICLE_FEATURES)
             h1 = th.addmm(c1.bias, v, c1.weight.t()).relu_()
             h2 = th.addmm(c2.bias, h1, c2.weight.t()).relu_()
-            pooled, arg = h2.view(n, self.n_vehicles, -1).max(dim=1)
+            pooled = h2.view(n, self.n_vehicles, -1).amax(dim=1)
             a = th.cat((pooled, x[:, :N_EGO]), dim=1)
-            conv = (v, h1, h2, arg)
+            conv = (v, h1, h2, pooled)
         else:
             a = x
         acts = [a]
@@ -124,14 +124,17 @@ class ManualQNet:
                     g = _threshold_backward(g, a_in, 0)
         if self.conv is not None:
             assert cache.conv is not None
-            v, h1, h2, arg = cache.conv
+            v, h1, h2, pooled = cache.conv
             c1, c2 = self.conv
             k = self.n_vehicles
             f2 = h2.shape[1]
-            d_pooled = g[:, :f2]
-            dh2 = th.zeros((b, k, f2), dtype=g.dtype).scatter_(1, arg[:b].unsqueeze(1),
-                                                                d_pooled.unsqueeze(1))
-            dh2 = _threshold_backward(dh2.view(b * k, f2), h2[: b * k], 0)
+            # amax's gradient, as autograd defines it: shared equally among tied maxima.
+            # (max(dim) with indices would be 7x slower here; ties carry equal inputs, so
+            # either choice gives the same parameter gradients.)
+            winners = (h2[: b * k].view(b, k, f2) == pooled[:b].unsqueeze(1)).to(g.dtype)
+            share = g[:, :f2] / winners.sum(1)
+            dh2 = winners.mul_(share.unsqueeze(1)).view(b * k, f2)
+            dh2 = _threshold_backward(dh2, h2[: b * k], 0)
             grads.append(dh2.sum(0))
             grads.append(dh2.t().mm(h1[: b * k]))
             dh1 = _threshold_backward(dh2.mm(c2.weight), h1[: b * k], 0)
@@ -141,15 +144,40 @@ class ManualQNet:
         return grads
 
 
-@th.no_grad()
-def rmsprop_step(optimizer: th.optim.Optimizer, params: list[th.Tensor],
-                 grads: list[th.Tensor]) -> bool:
-    """One ``torch.optim.RMSprop`` step with given gradients, on the optimizer's own state.
+class FlatParams:
+    """The parameters of a module as views of one flat tensor, for one-op optimizer steps.
 
-    ``v ← α·v + (1 − α)·g²; p ← p − lr·g / (√v + ε)``, exactly torch's non-centred RMSprop
-    without momentum or weight decay, with its state (``step``, ``square_avg``) kept in the
-    format torch uses, so ``optimizer.state_dict()`` and later ``optimizer.step()`` calls
-    continue seamlessly.
+    The ``nn.Parameter`` objects stay the same (the optimizer and ``state_dict`` see no
+    difference); only their storage moves into ``self.flat``.
+    """
+
+    def __init__(self, params: list[th.Tensor]) -> None:
+        self.params = params
+        self.numel = [p.numel() for p in params]
+        self.flat = th.cat([p.detach().reshape(-1) for p in params])
+        offset = 0
+        for p, n in zip(params, self.numel, strict=True):
+            p.data = self.flat[offset : offset + n].view_as(p)
+            offset += n
+        self.square_avg = th.zeros_like(self.flat)
+
+    def views(self, flat: th.Tensor) -> list[th.Tensor]:
+        """``flat`` split into tensors shaped like the parameters (views)."""
+        return [c.view_as(p) for c, p in zip(flat.split(self.numel), self.params, strict=True)]
+
+    def cat(self, tensors: list[th.Tensor]) -> th.Tensor:
+        """Parameter-shaped tensors as one flat tensor."""
+        return th.cat([t.reshape(-1) for t in tensors])
+
+
+@th.no_grad()
+def rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams, grad: th.Tensor) -> bool:
+    """One ``torch.optim.RMSprop`` step with the given flat gradient.
+
+    ``v ← α·v + (1 − α)·g²; p ← p − lr·g / (√v + ε)``: torch's non-centred RMSprop without
+    momentum or weight decay. Its state (``step``, ``square_avg``) stays in torch's format,
+    as views of one flat tensor, so ``optimizer.state_dict()``, ``load_state_dict`` and a
+    later ``optimizer.step()`` all continue seamlessly.
 
     Returns:
         False (and does nothing) when the optimizer or its settings are not that case.
@@ -161,16 +189,22 @@ def rmsprop_step(optimizer: th.optim.Optimizer, params: list[th.Tensor],
             or group["maximize"]):
         return False
     state = optimizer.state
-    p0 = params[0]
-    if p0 not in state or "square_avg" not in state[p0]:
-        for p in params:
-            state[p] = {"step": th.tensor(0.0), "square_avg": th.zeros_like(p)}
+    p0 = flat.params[0]
+    st0 = state.get(p0)
+    sq = flat.square_avg
+    if st0 is None or "square_avg" not in st0:
+        sq.zero_()
+        step = th.tensor(0.0)
+        for p, v in zip(flat.params, flat.views(sq), strict=True):
+            state[p] = {"step": step, "square_avg": v}
+    elif st0["square_avg"].data_ptr() != sq.data_ptr():
+        # The state was replaced (load_state_dict): move it into the flat tensor.
+        sq.copy_(flat.cat([state[p]["square_avg"] for p in flat.params]))
+        step = th.tensor(float(st0["step"]))
+        for p, v in zip(flat.params, flat.views(sq), strict=True):
+            state[p] = {"step": step, "square_avg": v}
     alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
-    sq = [state[p]["square_avg"] for p in params]
-    th._foreach_mul_(sq, alpha)
-    th._foreach_addcmul_(sq, grads, grads, value=1.0 - alpha)
-    avg = th._foreach_sqrt(sq)
-    th._foreach_add_(avg, eps)
-    th._foreach_addcdiv_(params, grads, avg, value=-lr)
-    th._foreach_add_([state[p]["step"] for p in params], 1.0)
+    sq.mul_(alpha).addcmul_(grad, grad, value=1.0 - alpha)
+    flat.flat.addcdiv_(grad, sq.sqrt().add_(eps), value=-lr)
+    state[p0]["step"].add_(1.0)  # one tensor shared by all parameters' states
     return True
