@@ -69,9 +69,19 @@ def common_kwargs(net: str, impl: str, learning_starts: int) -> dict[str, Any]:
     pk = net_policy_kwargs(net, impl=impl)  # type: ignore[arg-type]
     pk["optimizer_class"] = th.optim.RMSprop
     pk["optimizer_kwargs"] = dict(RMSPROP_KWARGS)
-    return dict(policy_kwargs=pk, learning_rate=2.5e-4, buffer_size=100_000,
-                learning_starts=learning_starts, batch_size=32, gamma=0.99, train_freq=1,
-                gradient_steps=1, target_update_interval=30_000, seed=0, device="cpu")
+    return dict(
+        policy_kwargs=pk,
+        learning_rate=2.5e-4,
+        buffer_size=100_000,
+        learning_starts=learning_starts,
+        batch_size=32,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        target_update_interval=30_000,
+        seed=0,
+        device="cpu",
+    )
 
 
 def make_env() -> gym.Env:
@@ -83,8 +93,9 @@ def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float,
     if kind == "double_dqn":
         model: DQN = DoubleDQN(env=make_env(), exploration_steps=500_000, **kw)
     else:
-        model = DQN("MlpPolicy", make_env(), exploration_fraction=0.25,
-                    exploration_final_eps=0.1, **kw)
+        model = DQN(
+            "MlpPolicy", make_env(), exploration_fraction=0.25, exploration_final_eps=0.1, **kw
+        )
     timer = Timer(warmup + 1)
     model.learn(warmup + steps, callback=timer)
     return timer.steps_per_second, model
@@ -98,8 +109,11 @@ def eval_time(model: DQN) -> float:
 
 
 def projected(train_sps: float, warmup_sps: float, t_eval: float) -> float:
-    return (PAPER_LEARNING_STARTS / warmup_sps
-            + (PAPER_STEPS - PAPER_LEARNING_STARTS) / train_sps + PAPER_EVALS * t_eval)
+    return (
+        PAPER_LEARNING_STARTS / warmup_sps
+        + (PAPER_STEPS - PAPER_LEARNING_STARTS) / train_sps
+        + PAPER_EVALS * t_eval
+    )
 
 
 def warmup_sps(n: int = 5000) -> float:
@@ -146,23 +160,29 @@ def main() -> None:
         ours, model = run("double_dqn", net, "linear", steps, args.warmup)
         t_eval = eval_time(model)
         total = projected(ours, w_sps, t_eval)
-        print(f"\n[{net}] DoubleDQN: {ours:,.0f} train steps/s; evaluation (1000 episodes)"
-              f" {t_eval:.2f} s; projected 2M-step run {total / 60:.1f} min"
-              f" = {PAPER_STEPS / total:,.0f} end-to-end steps/s")
+        print(
+            f"\n[{net}] DoubleDQN: {ours:,.0f} train steps/s; evaluation (1000 episodes)"
+            f" {t_eval:.2f} s; projected 2M-step run {total / 60:.1f} min"
+            f" = {PAPER_STEPS / total:,.0f} end-to-end steps/s"
+        )
         if not args.skip_stock:
             impl = "conv1d" if net == "cnn" else "linear"
             stock, smodel = run("stock", net, impl, max(steps // 3, 1500), args.warmup)
             stock_total = projected(stock, w_sps, eval_time(smodel))
-            print(f"[{net}] stock SB3 DQN ({'Conv1d' if impl == 'conv1d' else 'MLP'}): "
-                  f"{stock:,.0f} train steps/s; projected 2M-step run {stock_total / 60:.1f} min"
-                  f"\n[{net}] speed-up: {ours / stock:.2f}x (training),"
-                  f" {stock_total / total:.2f}x (end to end)")
+            print(
+                f"[{net}] stock SB3 DQN ({'Conv1d' if impl == 'conv1d' else 'MLP'}): "
+                f"{stock:,.0f} train steps/s; projected 2M-step run {stock_total / 60:.1f} min"
+                f"\n[{net}] speed-up: {ours / stock:.2f}x (training),"
+                f" {stock_total / total:.2f}x (end to end)"
+            )
         if net == "fcnn":
             peak = sgemm_gflops()
             achieved = fcnn_flops_per_step() * ours / 1e9
-            print(f"[fcnn] arithmetic: {fcnn_flops_per_step() / 1e6:.1f} MFLOP per step →"
-                  f" {achieved:.1f} GFLOP/s; single-thread sgemm (32×512·512×512):"
-                  f" {peak:.1f} GFLOP/s → {100 * achieved / peak:.0f}% of it")
+            print(
+                f"[fcnn] arithmetic: {fcnn_flops_per_step() / 1e6:.1f} MFLOP per step →"
+                f" {achieved:.1f} GFLOP/s; single-thread sgemm (32×512·512×512):"
+                f" {peak:.1f} GFLOP/s → {100 * achieved / peak:.0f}% of it"
+            )
 
 
 if __name__ == "__main__":

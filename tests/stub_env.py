@@ -26,7 +26,7 @@ class StubTruckEnv(gym.Env[np.ndarray, np.int64]):
         crash_prob: per-step probability of a crash (``terminated=True``).
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium API)
 
     def __init__(
         self, agent: str = "agent2", episode_steps: int = 40, crash_prob: float = 0.01
@@ -68,8 +68,9 @@ def register_stub() -> None:
 class StubEvalResult:
     """The fields of ``truck_lanes.envs.evaluation.EvalResult`` that training reads."""
 
-    def __init__(self, pi: np.ndarray, crashed: np.ndarray, shares: dict[str, float],
-                 wall_time: float) -> None:
+    def __init__(
+        self, pi: np.ndarray, crashed: np.ndarray, shares: dict[str, float], wall_time: float
+    ) -> None:
         self.pi = pi
         self.collision_free = float(1.0 - crashed.mean())
         self.performance_index = float(pi.mean())
@@ -104,9 +105,15 @@ STUB_ACTION_NAMES = {
 }
 
 
-def evaluate_stub(policy: Any, scenario: str = "highway", n_episodes: int = 1000, *,
-                  sim: Any = None, seed_base: int = 1_000_000_000,
-                  progress: bool = False) -> StubEvalResult:
+def evaluate_stub(
+    policy: Any,
+    scenario: str = "highway",
+    n_episodes: int = 1000,
+    *,
+    sim: Any = None,
+    seed_base: int = 1_000_000_000,
+    progress: bool = False,
+) -> StubEvalResult:
     """Run ``policy`` greedily on the stub env with seeds ``seed_base + i`` (batch of 1)."""
     import time
 

@@ -15,8 +15,14 @@ ACT = gym.spaces.Discrete(6)
 
 def add(buf, k, *, done=False, truncated=False):
     obs = np.full((1, 27), k, np.float32)
-    buf.add(obs, obs + 0.5, np.array([k % 6]), np.array([float(k)]), np.array([done]),
-            [{"TimeLimit.truncated": truncated}])
+    buf.add(
+        obs,
+        obs + 0.5,
+        np.array([k % 6]),
+        np.array([float(k)]),
+        np.array([done]),
+        [{"TimeLimit.truncated": truncated}],
+    )
 
 
 def test_drop_last_transition_leaves_out_truncated_and_keeps_terminal():
@@ -30,8 +36,9 @@ def test_drop_last_transition_leaves_out_truncated_and_keeps_terminal():
     assert buf.terminals[:2, 0].tolist() == [0.0, 1.0]
     b = buf.sample_tensors(256)
     stored = {0.0: 0.0, 2.0: 1.0}
-    for o, d, r in zip(b.observations[:, 0].tolist(), b.dones[:, 0].tolist(),
-                       b.rewards[:, 0].tolist(), strict=True):
+    for o, d, r in zip(
+        b.observations[:, 0].tolist(), b.dones[:, 0].tolist(), b.rewards[:, 0].tolist(), strict=True
+    ):
         assert stored[o] == d and r == o
     assert 1.0 not in b.observations[:, 0].tolist()
 
@@ -83,8 +90,14 @@ class CountingStub(StubTruckEnv):
 @pytest.mark.parametrize("drop", [True, False])
 def test_training_stores_every_transition_but_successful_ends(drop):
     env = CountingStub()
-    m = DoubleDQN(env=env, policy_kwargs=net_policy_kwargs("cnn"), buffer_size=5000,
-                  learning_starts=2000, drop_last_transition=drop, seed=1)
+    m = DoubleDQN(
+        env=env,
+        policy_kwargs=net_policy_kwargs("cnn"),
+        buffer_size=5000,
+        learning_starts=2000,
+        drop_last_transition=drop,
+        seed=1,
+    )
     m.learn(1500)
     buf = m.replay_buffer
     assert env.n_truncated > 50 and env.n_terminated > 10

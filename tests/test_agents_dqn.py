@@ -60,7 +60,12 @@ def test_train_step_is_one_plain_rmsprop_step_without_clipping():
     assert isinstance(opt, th.optim.RMSprop) and m.max_grad_norm is None
     g = opt.param_groups[0]
     assert (g["lr"], g["alpha"], g["eps"], g["momentum"], g["centered"]) == (
-        2.5e-4, 0.9, 1e-7, 0, False)
+        2.5e-4,
+        0.9,
+        1e-7,
+        0,
+        False,
+    )
     # Reproduce one update by hand: v = 0.9 v + 0.1 g², p -= lr·g / (sqrt(v) + eps).
     before = [p.detach().clone() for p in m.q_net.parameters()]
     v_before = [opt.state[p]["square_avg"].clone() for p in m.q_net.parameters()]
@@ -72,8 +77,9 @@ def test_train_step_is_one_plain_rmsprop_step_without_clipping():
     m.train(gradient_steps=1, batch_size=32)
     for p, p0, v0, gr in zip(m.q_net.parameters(), before, v_before, grads, strict=True):
         v = 0.9 * v0 + 0.1 * gr**2
-        th.testing.assert_close(p.detach(), p0 - 2.5e-4 * gr / (v.sqrt() + 1e-7),
-                                rtol=1e-5, atol=1e-8)
+        th.testing.assert_close(
+            p.detach(), p0 - 2.5e-4 * gr / (v.sqrt() + 1e-7), rtol=1e-5, atol=1e-8
+        )
 
 
 def test_epsilon_decays_over_absolute_steps_whatever_the_run_length():
@@ -96,15 +102,19 @@ def test_target_net_is_copied_every_interval():
     def spy():
         original()
         copies.append(m.num_timesteps)
-        assert all(th.equal(p, q) for p, q in
-                   zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True))
+        assert all(
+            th.equal(p, q)
+            for p, q in zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True)
+        )
 
     m.update_target = spy
     m.learn(350)
     assert copies == [100, 200, 300]
     # Between copies the online net moves on and the target does not.
-    assert not all(th.equal(p, q) for p, q in
-                   zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True))
+    assert not all(
+        th.equal(p, q)
+        for p, q in zip(m.q_net.parameters(), m.q_net_target.parameters(), strict=True)
+    )
 
 
 def test_greedy_path_equals_sb3_predict():
@@ -125,6 +135,7 @@ def test_save_load_round_trip_gives_same_actions(tmp_path):
     assert loaded.replay_buffer_kwargs["drop_last_transition"] is True
     obs = np.random.default_rng(1).uniform(-1, 1, size=(200, 27)).astype(np.float32)
     assert np.array_equal(loaded.greedy_actions(obs), m.greedy_actions(obs))
-    for p, q in zip(m.policy.state_dict().values(), loaded.policy.state_dict().values(),
-                    strict=True):
+    for p, q in zip(
+        m.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True
+    ):
         assert th.equal(p, q)

@@ -11,8 +11,14 @@ from .stub_env import StubTruckEnv
 
 
 def trained(net: str, manual: bool | None = None) -> DoubleDQN:
-    m = DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs(net),
-                  buffer_size=5000, learning_starts=100, seed=0, manual_grad=manual)
+    m = DoubleDQN(
+        env=StubTruckEnv("agent2"),
+        policy_kwargs=net_policy_kwargs(net),
+        buffer_size=5000,
+        learning_starts=100,
+        seed=0,
+        manual_grad=manual,
+    )
     m.learn(300)
     return m
 
@@ -47,9 +53,10 @@ def test_manual_update_equals_autograd_update(net):
         auto.train(1, 32)
     for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
         th.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
-    for p, q in zip(m.policy.parameters(), auto.policy.parameters(), strict=True):
+    for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
         s1, s2 = m.policy.optimizer.state[p], auto.policy.optimizer.state[q]
         th.testing.assert_close(s1["square_avg"], s2["square_avg"], rtol=1e-4, atol=1e-9)
+        assert float(s1["step"]) == float(s2["step"]) == 205
 
 
 def test_manual_path_survives_save_load_and_keeps_training(tmp_path):
@@ -57,13 +64,14 @@ def test_manual_path_survives_save_load_and_keeps_training(tmp_path):
     m.save(tmp_path / "m.zip")
     loaded = DoubleDQN.load(tmp_path / "m.zip", env=StubTruckEnv("agent2"))
     assert loaded._m_online is not None
-    sq = [loaded.policy.optimizer.state[p]["square_avg"].clone()
-          for p in loaded.q_net.parameters()]
-    for a, b in zip(sq, [m.policy.optimizer.state[p]["square_avg"]
-                         for p in m.q_net.parameters()], strict=True):
+    sq = [loaded.policy.optimizer.state[p]["square_avg"].clone() for p in loaded.q_net.parameters()]
+    for a, b in zip(
+        sq, [m.policy.optimizer.state[p]["square_avg"] for p in m.q_net.parameters()], strict=True
+    ):
         th.testing.assert_close(a, b)
     loaded.learn(200, reset_num_timesteps=False)  # a buffer-less resume still trains
     obs = np.random.default_rng(0).uniform(-1, 1, size=(20, 27)).astype(np.float32)
     assert loaded.greedy_actions(obs).shape == (20,)
-    assert not all(th.equal(p, q) for p, q in
-                   zip(loaded.q_net.parameters(), m.q_net.parameters(), strict=True))
+    assert not all(
+        th.equal(p, q) for p, q in zip(loaded.q_net.parameters(), m.q_net.parameters(), strict=True)
+    )

@@ -13,8 +13,9 @@ OBS_SPACE = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
 
 
 def make(net: str, agent: str = "agent2", **kw) -> DoubleDQN:
-    return DoubleDQN(env=StubTruckEnv(agent), policy_kwargs=net_policy_kwargs(net, **kw),
-                     buffer_size=100, seed=0)
+    return DoubleDQN(
+        env=StubTruckEnv(agent), policy_kwargs=net_policy_kwargs(net, **kw), buffer_size=100, seed=0
+    )
 
 
 def n_params(model: DoubleDQN) -> int:

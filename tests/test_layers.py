@@ -49,7 +49,9 @@ def test_sim_sources_import_only_numpy_numba_and_the_standard_library() -> None:
         "typing",
         "collections",
         "__future__",
-        "functools", "hashlib", "pathlib",
+        "functools",
+        "hashlib",
+        "pathlib",
         "truck_lanes",
     }
     for path in Path(truck_lanes.sim.__file__).parent.glob("*.py"):

@@ -23,8 +23,13 @@ CONF_DIR = str(REPO / "conf")
 
 
 def run_cli(*overrides: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "truck_lanes.run", *overrides], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "truck_lanes.run", *overrides],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def compose_cfg(*overrides: str, hydra_cfg: bool = True):
@@ -52,20 +57,30 @@ def test_bare_config_is_agent2_cnn_highway_with_paper_hyperparameters():
     assert isinstance(run, RunConfig)
     assert (run.agent.name, run.net.name, run.env.name) == ("agent2", "cnn", "highway")
     t = run.train
-    assert (t.total_timesteps, t.gamma, t.learning_starts, t.buffer_size, t.batch_size,
-            t.target_update_interval, t.exploration_steps, t.learning_rate) == (
-        2_000_000, 0.99, 50_000, 500_000, 32, 30_000, 500_000, 2.5e-4)
+    assert (
+        t.total_timesteps,
+        t.gamma,
+        t.learning_starts,
+        t.buffer_size,
+        t.batch_size,
+        t.target_update_interval,
+        t.exploration_steps,
+        t.learning_rate,
+    ) == (2_000_000, 0.99, 50_000, 500_000, 32, 30_000, 500_000, 2.5e-4)
     assert (t.exploration_initial_eps, t.exploration_final_eps) == (1.0, 0.1)
     assert t.drop_last_transition and t.max_grad_norm is None
     assert (run.eval.freq, run.eval.n_episodes) == (50_000, 1000)
     assert run.net.hidden == [64]
 
 
-@pytest.mark.parametrize(("agent", "net", "steps", "hidden"), [
-    ("agent1", "fcnn", 2_000_000, [512, 512]),
-    ("agent2", "fcnn", 3_000_000, [512, 512]),
-    ("agent1", "cnn", 2_000_000, [64]),
-])
+@pytest.mark.parametrize(
+    ("agent", "net", "steps", "hidden"),
+    [
+        ("agent1", "fcnn", 2_000_000, [512, 512]),
+        ("agent2", "fcnn", 3_000_000, [512, 512]),
+        ("agent1", "cnn", 2_000_000, [64]),
+    ],
+)
 def test_paper_run_lengths_and_run_dir(agent, net, steps, hidden):
     cfg = compose_cfg(f"agent={agent}", f"net={net}", "seed=3", "env=overtake")
     assert cfg.train.total_timesteps == steps and list(cfg.net.hidden) == hidden
@@ -81,14 +96,17 @@ def test_smoke_experiment_is_small():
     assert cfg.hydra.run.dir.startswith("outputs/smoke/")
 
 
-@pytest.mark.parametrize(("override", "named"), [
-    ("train.lerning_rate=0.1", "lerning_rate"),
-    ("seed=abc", "seed"),
-    ("train.batch_size=1.5", "batch_size"),
-    ("agent=agent3", "agent3"),
-    ("net.name=rnn", "net.name"),
-    ("train.gamma=1.5", "train.gamma"),
-])
+@pytest.mark.parametrize(
+    ("override", "named"),
+    [
+        ("train.lerning_rate=0.1", "lerning_rate"),
+        ("seed=abc", "seed"),
+        ("train.batch_size=1.5", "batch_size"),
+        ("agent=agent3", "agent3"),
+        ("net.name=rnn", "net.name"),
+        ("train.gamma=1.5", "train.gamma"),
+    ],
+)
 def test_bad_override_fails_at_start_naming_it(override, named, tmp_path):
     res = run_cli("experiment=smoke", f"hydra.run.dir={tmp_path}", override, timeout=60)
     assert res.returncode != 0
@@ -103,19 +121,38 @@ def test_smoke_run_end_to_end(tmp_path):
     assert "done: 2,500 steps" in out and "steps/s" in out
     assert steps_of(tmp_path / "evaluations.csv") == [1000, 2000]
     header = rows(tmp_path / "evaluations.csv")[0].keys()
-    for col in ("collision_free", "performance_index", "action_share/keep",
-                "action_share/right", "pi_hist/0", "pi_hist/59", "wall_time"):
+    for col in (
+        "collision_free",
+        "performance_index",
+        "action_share/keep",
+        "action_share/right",
+        "pi_hist/0",
+        "pi_hist/59",
+        "wall_time",
+    ):
         assert col in header
-    for f in ("model_1000.zip", "model_2000.zip", "best_model.zip", "final_model.zip",
-              "replay_buffer.pkl", ".hydra/config.yaml"):
+    for f in (
+        "model_1000.zip",
+        "model_2000.zip",
+        "best_model.zip",
+        "final_model.zip",
+        "replay_buffer.pkl",
+        ".hydra/config.yaml",
+    ):
         assert (tmp_path / f).is_file(), f
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(tmp_path / "tb"))
     acc.Reload()
     scalars = set(acc.Tags()["scalars"])
-    for tag in ("eval/collision_free", "eval/performance_index", "eval/action_share/keep",
-                "eval/action_share/brake9", "rollout/exploration_rate", "train/loss"):
+    for tag in (
+        "eval/collision_free",
+        "eval/performance_index",
+        "eval/action_share/keep",
+        "eval/action_share/brake9",
+        "rollout/exploration_rate",
+        "train/loss",
+    ):
         assert tag in scalars, tag
     assert "eval/performance_index_hist" in acc.Tags()["histograms"]
     assert [e.step for e in acc.Scalars("eval/collision_free")] == [1000, 2000]
@@ -165,23 +202,32 @@ def test_resume_after_kill_between_csv_row_and_checkpoint(tmp_path, monkeypatch)
 
 
 def test_resume_after_sigkill_loses_and_duplicates_no_row(tmp_path):
-    args = [sys.executable, "-m", "truck_lanes.run", "experiment=smoke",
-            f"hydra.run.dir={tmp_path}", "train.total_timesteps=6000"]
-    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    args = [
+        sys.executable,
+        "-m",
+        "truck_lanes.run",
+        "experiment=smoke",
+        f"hydra.run.dir={tmp_path}",
+        "train.total_timesteps=6000",
+    ]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     csv_path = tmp_path / "evaluations.csv"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
-        if (tmp_path / "replay_buffer.pkl").exists() and csv_path.exists() and len(
-                steps_of(csv_path)) >= 2:
+        if (
+            (tmp_path / "replay_buffer.pkl").exists()
+            and csv_path.exists()
+            and len(steps_of(csv_path)) >= 2
+        ):
             break
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     killed_at = steps_of(csv_path)
     assert 2 <= len(killed_at) < 6
-    res = run_cli("experiment=smoke", f"hydra.run.dir={tmp_path}",
-                  "train.total_timesteps=6000", "resume=true")
+    res = run_cli(
+        "experiment=smoke", f"hydra.run.dir={tmp_path}", "train.total_timesteps=6000", "resume=true"
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming from model_" in res.stdout + res.stderr
     assert steps_of(csv_path) == [1000, 2000, 3000, 4000, 5000, 6000]

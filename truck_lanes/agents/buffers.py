@@ -80,8 +80,9 @@ class PaperReplayBuffer(ReplayBuffer):
         if drop_last_transition and n_envs != 1:
             raise ValueError(f"drop_last_transition=True needs n_envs=1, got n_envs={n_envs}")
         if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
-            raise ValueError(f"PaperReplayBuffer needs a flat Box observation space, got "
-                             f"{observation_space}")
+            raise ValueError(
+                f"PaperReplayBuffer needs a flat Box observation space, got {observation_space}"
+            )
         super().__init__(
             buffer_size,
             observation_space,
@@ -165,8 +166,9 @@ class PaperReplayBuffer(ReplayBuffer):
         if env is not None:
             raise ValueError("PaperReplayBuffer does not support VecNormalize")
         b = self.sample_tensors(batch_size)
-        return ReplayBufferSamples(b.observations, b.actions, b.next_observations, b.dones,
-                                   b.rewards)
+        return ReplayBufferSamples(
+            b.observations, b.actions, b.next_observations, b.dones, b.rewards
+        )
 
     def stored_size(self) -> int:
         """Number of transitions held."""

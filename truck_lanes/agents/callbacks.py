@@ -241,8 +241,9 @@ class PaperEvalCallback(BaseCallback):
 
     def evaluate_now(self) -> EvalSummary:
         """Evaluate the current model, log, append the csv row and checkpoint."""
-        steps = self.num_timesteps = self.model.num_timesteps
-        policy = SB3Policy(self.model, name=f"step{steps}")
+        model: Any = self.model
+        steps = self.num_timesteps = model.num_timesteps
+        policy = SB3Policy(model, name=f"step{steps}")
         kwargs: dict[str, Any] = {"n_episodes": self.n_episodes, "sim": self.sim_overrides}
         if self.seed_base is not None:
             kwargs["seed_base"] = self.seed_base
@@ -264,9 +265,9 @@ class PaperEvalCallback(BaseCallback):
             self.model.save(path)
             if is_best:
                 shutil.copyfile(path, self.run_dir / BEST_MODEL_FILE)
-        if self.save_replay_buffer and self.model.replay_buffer is not None:
-            buffer = self.model.replay_buffer
-            buffer.saved_at_timesteps = steps  # type: ignore[attr-defined]
+        if self.save_replay_buffer and model.replay_buffer is not None:
+            buffer = model.replay_buffer
+            buffer.saved_at_timesteps = steps
             _save_pickle_atomic(buffer, self.run_dir / REPLAY_BUFFER_FILE)
 
         self.n_evaluations += 1
@@ -274,7 +275,11 @@ class PaperEvalCallback(BaseCallback):
         if self.verbose:
             log.info(
                 "eval @ %d: collision-free %.3f, p̃ %.4f%s (%.1f s)",
-                steps, score[1], score[0], " (best)" if is_best else "", eval_time,
+                steps,
+                score[1],
+                score[0],
+                " (best)" if is_best else "",
+                eval_time,
             )
         return self.last
 
@@ -291,8 +296,11 @@ class PaperEvalCallback(BaseCallback):
         for name in names:
             rec(f"eval/action_share/{name}", float(shares.get(name, 0.0)))
         # The p̃ distribution of the 1,000 episodes, as a TensorBoard histogram.
-        rec("eval/performance_index_hist", np.asarray(result.pi, dtype=np.float64),
-            exclude=("stdout", "log", "json", "csv"))
+        rec(
+            "eval/performance_index_hist",
+            np.asarray(result.pi, dtype=np.float64),
+            exclude=("stdout", "log", "json", "csv"),
+        )
         self.logger.dump(step=int(row["timesteps"]))
 
 

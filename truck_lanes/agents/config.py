@@ -114,13 +114,19 @@ class TrainConfig:
     """The paper's replay rule: do not store the last transition of a successful episode."""
 
     def __post_init__(self) -> None:
-        for name in ("total_timesteps", "learning_rate", "buffer_size", "batch_size",
-                     "target_update_interval", "train_freq", "exploration_steps"):
+        for name in (
+            "total_timesteps",
+            "learning_rate",
+            "buffer_size",
+            "batch_size",
+            "target_update_interval",
+            "train_freq",
+            "exploration_steps",
+        ):
             _positive(f"train.{name}", getattr(self, name))
         for name in ("learning_starts", "gradient_steps", "rmsprop_eps"):
             _positive(f"train.{name}", getattr(self, name), zero_ok=True)
-        for name in ("gamma", "rmsprop_alpha", "exploration_initial_eps",
-                     "exploration_final_eps"):
+        for name in ("gamma", "rmsprop_alpha", "exploration_initial_eps", "exploration_final_eps"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"train.{name}={v!r} must be in [0, 1]")

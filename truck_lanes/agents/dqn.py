@@ -232,8 +232,8 @@ class DoubleDQN(DQN):
     @th.no_grad()
     def update_target(self) -> None:
         """Set θ⁻ ← τ·θ + (1 − τ)·θ⁻ (a hard copy for the paper's τ = 1)."""
-        online = list(self.q_net.parameters())
-        target = list(self.q_net_target.parameters())
+        online: list[th.Tensor] = list(self.q_net.parameters())
+        target: list[th.Tensor] = list(self.q_net_target.parameters())
         if self.tau == 1.0:
             th._foreach_copy_(target, online)
         else:
@@ -256,7 +256,7 @@ class DoubleDQN(DQN):
     ) -> tuple[np.ndarray, np.ndarray]:
         # The same draws as SB3's DQN.predict (one np.random.rand() per call, then a uniform
         # action per env), with the greedy branch calling the Q-network directly.
-        if self.num_timesteps < learning_starts or np.random.rand() < self.exploration_rate:
+        if self.num_timesteps < learning_starts or np.random.rand() < self.exploration_rate:  # noqa: NPY002 (SB3's generator)
             action = np.array([self.action_space.sample() for _ in range(n_envs)])
         else:
             assert self._last_obs is not None

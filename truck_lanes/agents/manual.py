@@ -15,6 +15,7 @@ DoubleDQN falls back to autograd.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch as th
@@ -60,12 +61,15 @@ class ManualQNet:
             self.n_vehicles = 0
         else:
             raise UnsupportedNet(f"features extractor {type(ext).__name__}")
-        layers = list(q_network.q_net)
+        layers = list(q_network.q_net)  # type: ignore[arg-type]  # an nn.Sequential
         linears = layers[0::2]
         relus = layers[1::2]
-        if (not linears or len(relus) != len(linears) - 1
-                or not all(isinstance(m, nn.Linear) for m in linears)
-                or not all(isinstance(m, nn.ReLU) for m in relus)):
+        if (
+            not linears
+            or len(relus) != len(linears) - 1
+            or not all(isinstance(m, nn.Linear) for m in linears)
+            or not all(isinstance(m, nn.ReLU) for m in relus)
+        ):
             raise UnsupportedNet(f"head {q_network.q_net}")
         self.linears: list[nn.Linear] = linears
         # Gradients are returned in the order of q_network.parameters().
@@ -125,7 +129,7 @@ class ManualQNet:
         if self.conv is not None:
             assert cache.conv is not None
             v, h1, h2, pooled = cache.conv
-            c1, c2 = self.conv
+            c2 = self.conv[1]
             k = self.n_vehicles
             f2 = h2.shape[1]
             # amax's gradient, as autograd defines it: shared equally among tied maxima.
@@ -151,8 +155,8 @@ class FlatParams:
     difference); only their storage moves into ``self.flat``.
     """
 
-    def __init__(self, params: list[th.Tensor]) -> None:
-        self.params = params
+    def __init__(self, params: Sequence[th.Tensor]) -> None:
+        self.params = list(params)
         self.numel = [p.numel() for p in params]
         self.flat = th.cat([p.detach().reshape(-1) for p in params])
         offset = 0
@@ -185,8 +189,12 @@ def rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams, grad: th.Tenso
     if type(optimizer) is not th.optim.RMSprop or len(optimizer.param_groups) != 1:
         return False
     group = optimizer.param_groups[0]
-    if (group["momentum"] != 0 or group["centered"] or group["weight_decay"] != 0
-            or group["maximize"]):
+    if (
+        group["momentum"] != 0
+        or group["centered"]
+        or group["weight_decay"] != 0
+        or group["maximize"]
+    ):
         return False
     state = optimizer.state
     p0 = flat.params[0]
@@ -194,17 +202,15 @@ def rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams, grad: th.Tenso
     sq = flat.square_avg
     if st0 is None or "square_avg" not in st0:
         sq.zero_()
-        step = th.tensor(0.0)
         for p, v in zip(flat.params, flat.views(sq), strict=True):
-            state[p] = {"step": step, "square_avg": v}
+            state[p] = {"step": th.tensor(0.0), "square_avg": v}
     elif st0["square_avg"].data_ptr() != sq.data_ptr():
         # The state was replaced (load_state_dict): move it into the flat tensor.
         sq.copy_(flat.cat([state[p]["square_avg"] for p in flat.params]))
-        step = th.tensor(float(st0["step"]))
         for p, v in zip(flat.params, flat.views(sq), strict=True):
-            state[p] = {"step": step, "square_avg": v}
+            state[p] = {"step": state[p]["step"], "square_avg": v}
     alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
     sq.mul_(alpha).addcmul_(grad, grad, value=1.0 - alpha)
     flat.flat.addcdiv_(grad, sq.sqrt().add_(eps), value=-lr)
-    state[p0]["step"].add_(1.0)  # one tensor shared by all parameters' states
+    th._foreach_add_([state[p]["step"] for p in flat.params], 1.0)
     return True

@@ -67,8 +67,11 @@ def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
     """A fresh :class:`DoubleDQN` with the configured network and hyperparameters."""
     t = cfg.train
     policy_kwargs = net_policy_kwargs(
-        cfg.net.name, hidden=cfg.net.hidden, n_filters=cfg.net.n_filters, impl=cfg.net.conv_impl
-    )  # type: ignore[arg-type]
+        cfg.net.name,
+        hidden=cfg.net.hidden,
+        n_filters=cfg.net.n_filters,
+        impl=cfg.net.conv_impl,  # type: ignore[arg-type]  # validated by NetConfig
+    )
     policy_kwargs["optimizer_class"] = th.optim.RMSprop
     policy_kwargs["optimizer_kwargs"] = {
         "alpha": t.rmsprop_alpha,
@@ -178,7 +181,7 @@ def train_run(
         model = DoubleDQN.load(point.model_path, env=env, device=cfg.device)
         model.load_replay_buffer(point.replay_buffer_path)
         # A new process cannot continue the killed process's episode: start a fresh one.
-        model._last_obs = None  # type: ignore[assignment]
+        model._last_obs = None
         dropped = truncate_evaluations(run_dir / EVAL_CSV, point.timesteps)
         out(
             f"resuming from {point.model_path.name} (step {point.timesteps:,}, "

@@ -96,12 +96,14 @@ class Renderer:
     def lateral_scale(scene: Scene) -> float:
         """Pixels per metre across the road for ``scene``'s road width [px/m]."""
         usable = HEIGHT - TEXT_BAND - 2 * ROAD_MARGIN
-        return min(LATERAL_STRETCH * WIDTH / VIEW_LENGTH,
-                   usable / (scene.n_lanes * scene.lane_width))
+        return min(
+            LATERAL_STRETCH * WIDTH / VIEW_LENGTH, usable / (scene.n_lanes * scene.lane_width)
+        )
 
     @staticmethod
-    def world_to_pixel(scene: Scene, x: np.ndarray | float, y: np.ndarray | float
-                       ) -> tuple[np.ndarray, np.ndarray]:
+    def world_to_pixel(
+        scene: Scene, x: np.ndarray | float, y: np.ndarray | float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Frame coordinates (column, row) [px] of world points (x, y) [m] in ``scene``.
 
         Larger ``y`` (further left) is drawn higher up, so the road reads like the paper's
@@ -134,15 +136,22 @@ class Renderer:
         for box, kind in zip(boxes, scene.kinds, strict=True):
             corners = _box_corners(box)
             col, row = self.world_to_pixel(scene, corners[:, 0], corners[:, 1])
-            draw.polygon(list(zip(col.tolist(), row.tolist(), strict=True)),
-                         fill=BODY_COLORS.get(kind, BODY_COLORS["car"]), outline=OUTLINE)
+            draw.polygon(
+                list(zip(col.tolist(), row.tolist(), strict=True)),
+                fill=BODY_COLORS.get(kind, BODY_COLORS["car"]),
+                outline=OUTLINE,
+            )
         velocities = np.asarray(scene.velocities, dtype=float).reshape(-1, 2)
         for box, kind, vel in zip(boxes, scene.kinds, velocities, strict=True):
             if kind != "trailer":  # one arrow per vehicle: the truck's starts at the tractor
                 self._draw_arrow(draw, scene, box, vel)
         speed = float(np.hypot(*velocities[0])) if len(velocities) else 0.0
-        draw.text((8, 4), f"t = {scene.time:5.1f} s    d = {scene.distance:6.1f} m    "
-                  f"v = {speed:4.1f} m/s", fill=TEXT, font=self._font)
+        draw.text(
+            (8, 4),
+            f"t = {scene.time:5.1f} s    d = {scene.distance:6.1f} m    v = {speed:4.1f} m/s",
+            fill=TEXT,
+            font=self._font,
+        )
         return np.asarray(img, dtype=np.uint8)
 
     def _background(self, scene: Scene) -> Image.Image:
@@ -155,12 +164,14 @@ class Renderer:
         draw = ImageDraw.Draw(img)
         lw = scene.lane_width
         for lane in range(scene.n_lanes):
-            _, (top, bottom) = self.world_to_pixel(scene, 0.0, np.array([lane + 0.5, lane - 0.5])
-                                                   * lw)
+            _, (top, bottom) = self.world_to_pixel(
+                scene, 0.0, np.array([lane + 0.5, lane - 0.5]) * lw
+            )
             color = ONCOMING_ROAD if lane in scene.oncoming_lanes else ROAD
             draw.rectangle((0, round(top), WIDTH, round(bottom)), fill=color)
         _, (top, bottom) = self.world_to_pixel(
-            scene, 0.0, np.array([scene.n_lanes - 0.5, -0.5]) * lw)
+            scene, 0.0, np.array([scene.n_lanes - 0.5, -0.5]) * lw
+        )
         for edge in (top, bottom):
             draw.line((0, round(edge), WIDTH, round(edge)), fill=EDGE, width=2)
         self._backgrounds[key] = img
@@ -170,20 +181,23 @@ class Renderer:
         """A translucent band along the setpoint lane's centreline."""
         half = 0.5 * SETPOINT_WIDTH * scene.lane_width
         _, (top, bottom) = self.world_to_pixel(
-            scene, 0.0, np.array([scene.setpoint_y + half, scene.setpoint_y - half]))
+            scene, 0.0, np.array([scene.setpoint_y + half, scene.setpoint_y - half])
+        )
         top_i, bottom_i = max(round(top), 0), min(round(bottom), HEIGHT)
         if bottom_i <= top_i:
             return
         region = (0, top_i, WIDTH, bottom_i)
         band = img.crop(region)
-        img.paste(Image.blend(band, Image.new("RGB", band.size, SETPOINT), SETPOINT_ALPHA),
-                  region)
+        img.paste(Image.blend(band, Image.new("RGB", band.size, SETPOINT), SETPOINT_ALPHA), region)
 
     def _draw_markings(self, draw: ImageDraw.ImageDraw, scene: Scene) -> None:
         """Dashed lines between lanes, moving with the road."""
         x_left = scene.ego_x - 0.5 * VIEW_LENGTH
-        starts = np.arange(math.floor(x_left / DASH_PERIOD) * DASH_PERIOD,
-                           x_left + VIEW_LENGTH + DASH_PERIOD, DASH_PERIOD)
+        starts = np.arange(
+            math.floor(x_left / DASH_PERIOD) * DASH_PERIOD,
+            x_left + VIEW_LENGTH + DASH_PERIOD,
+            DASH_PERIOD,
+        )
         col0, _ = self.world_to_pixel(scene, starts, 0.0)
         col1, _ = self.world_to_pixel(scene, starts + DASH_LENGTH, 0.0)
         for k in range(1, scene.n_lanes):
@@ -192,8 +206,9 @@ class Renderer:
             for a, b in zip(col0.tolist(), col1.tolist(), strict=True):
                 draw.line((a, r, b, r), fill=MARKING, width=2)
 
-    def _draw_arrow(self, draw: ImageDraw.ImageDraw, scene: Scene, box: np.ndarray,
-                    vel: np.ndarray) -> None:
+    def _draw_arrow(
+        self, draw: ImageDraw.ImageDraw, scene: Scene, box: np.ndarray, vel: np.ndarray
+    ) -> None:
         """A velocity arrow from the front bumper, ``ARROW_TIME * speed`` metres long."""
         speed = float(np.hypot(vel[0], vel[1]))
         if speed < 1e-6:
@@ -229,8 +244,7 @@ class Renderer:
             raise RuntimeError("show() needs Renderer(human=True); use draw() for frames")
         plt = self._plt
         if self._figure is None or not plt.fignum_exists(self._figure.number):
-            self._figure = plt.figure("truck_lanes", figsize=(WIDTH / 100, HEIGHT / 100),
-                                      dpi=100)
+            self._figure = plt.figure("truck_lanes", figsize=(WIDTH / 100, HEIGHT / 100), dpi=100)
             ax = self._figure.add_axes((0.0, 0.0, 1.0, 1.0))
             ax.set_axis_off()
             self._image = ax.imshow(frame, interpolation="nearest")
@@ -253,8 +267,9 @@ def _box_corners(box: np.ndarray) -> np.ndarray:
     x, y, heading, hl, hw = box
     c, s = math.cos(heading), math.sin(heading)
     local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return np.column_stack((x + local[:, 0] * c - local[:, 1] * s,
-                            y + local[:, 0] * s + local[:, 1] * c))
+    return np.column_stack(
+        (x + local[:, 0] * c - local[:, 1] * s, y + local[:, 0] * s + local[:, 1] * c)
+    )
 
 
 def _load_font() -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
@@ -276,17 +291,23 @@ def _interactive_pyplot() -> Any:
     """``matplotlib.pyplot`` with an interactive backend, or a clear error."""
     hint = "use render_mode='rgb_array' to get frames as arrays instead"
     if not _has_display():
-        raise RuntimeError(f"render_mode='human' needs a display, and none was found "
-                           f"(DISPLAY and WAYLAND_DISPLAY are unset); {hint}")
+        raise RuntimeError(
+            f"render_mode='human' needs a display, and none was found "
+            f"(DISPLAY and WAYLAND_DISPLAY are unset); {hint}"
+        )
     try:
         import matplotlib.pyplot as plt
     except ImportError as err:
-        raise ImportError(f"render_mode='human' needs matplotlib (pip install matplotlib); "
-                          f"or {hint}") from err
+        raise ImportError(
+            f"render_mode='human' needs matplotlib (pip install matplotlib); or {hint}"
+        ) from err
     backend = plt.get_backend().lower()
-    if backend in {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"} or \
-            backend.startswith("module://matplotlib_inline"):
-        raise RuntimeError(f"render_mode='human' needs an interactive matplotlib backend, but "
-                           f"matplotlib uses {backend!r} (no display?); {hint}")
+    if backend in {"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"} or backend.startswith(
+        "module://matplotlib_inline"
+    ):
+        raise RuntimeError(
+            f"render_mode='human' needs an interactive matplotlib backend, but "
+            f"matplotlib uses {backend!r} (no display?); {hint}"
+        )
     plt.ion()
     return plt
