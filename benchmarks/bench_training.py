@@ -22,7 +22,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -92,6 +96,9 @@ def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float,
     kw = common_kwargs(net, impl, warmup)
     if kind == "double_dqn":
         model: DQN = DoubleDQN(env=make_env(), exploration_steps=500_000, **kw)
+    elif kind == "double_dqn_autograd":
+        # The same algorithm with torch autograd instead of the hand-written passes.
+        model = DoubleDQN(env=make_env(), exploration_steps=500_000, manual_grad=False, **kw)
     else:
         model = DQN(
             "MlpPolicy", make_env(), exploration_fraction=0.25, exploration_final_eps=0.1, **kw
@@ -149,11 +156,18 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=0, help="timed steps (default per net)")
     ap.add_argument("--warmup", type=int, default=1000, help="learning_starts of the bench")
     ap.add_argument("--skip-stock", action="store_true")
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
+    record: dict[str, Any] = {
+        "command": "python benchmarks/bench_training.py " + " ".join(sys.argv[1:]),
+        "torch": th.__version__,
+        "load_average_at_start": os.getloadavg(),
+    }
     th.set_num_threads(1)
     th.set_flush_denormal(True)
     print(f"torch {th.__version__}, threads {th.get_num_threads()}, flush_denormal on")
     w_sps = warmup_sps()
+    record["warmup_steps_per_s"] = w_sps
     print(f"warm-up (random actions, no training): {w_sps:,.0f} steps/s")
     for net in args.nets:
         steps = args.steps or (8000 if net == "cnn" else 3000)
@@ -165,10 +179,32 @@ def main() -> None:
             f" {t_eval:.2f} s; projected 2M-step run {total / 60:.1f} min"
             f" = {PAPER_STEPS / total:,.0f} end-to-end steps/s"
         )
+        rec: dict[str, Any] = {
+            "double_dqn_train_steps_per_s": ours,
+            "eval_s": t_eval,
+            "projected_2m_min": total / 60,
+            "projected_end_to_end_steps_per_s": PAPER_STEPS / total,
+        }
+        auto, _ = run("double_dqn_autograd", net, "linear", max(steps // 2, 1500), args.warmup)
+        rec["double_dqn_autograd_train_steps_per_s"] = auto
+        print(f"[{net}] DoubleDQN with autograd (manual_grad=False): {auto:,.0f} train steps/s")
         if not args.skip_stock:
             impl = "conv1d" if net == "cnn" else "linear"
             stock, smodel = run("stock", net, impl, max(steps // 3, 1500), args.warmup)
             stock_total = projected(stock, w_sps, eval_time(smodel))
+            rec.update(
+                stock_train_steps_per_s=stock,
+                stock_projected_2m_min=stock_total / 60,
+                speedup_train=ours / stock,
+                speedup_end_to_end=stock_total / total,
+            )
+            if net == "cnn":
+                # Control: stock SB3 on our shared-linear form of the same CNN.
+                lin, _ = run("stock", net, "linear", max(steps // 3, 1500), args.warmup)
+                rec["stock_linear_extractor_train_steps_per_s"] = lin
+                print(
+                    f"[cnn] stock SB3 DQN on the shared-linear extractor: {lin:,.0f} train steps/s"
+                )
             print(
                 f"[{net}] stock SB3 DQN ({'Conv1d' if impl == 'conv1d' else 'MLP'}): "
                 f"{stock:,.0f} train steps/s; projected 2M-step run {stock_total / 60:.1f} min"
@@ -178,11 +214,19 @@ def main() -> None:
         if net == "fcnn":
             peak = sgemm_gflops()
             achieved = fcnn_flops_per_step() * ours / 1e9
+            rec.update(
+                gflops_achieved=achieved, sgemm_gflops=peak, fraction_of_sgemm=achieved / peak
+            )
             print(
                 f"[fcnn] arithmetic: {fcnn_flops_per_step() / 1e6:.1f} MFLOP per step →"
                 f" {achieved:.1f} GFLOP/s; single-thread sgemm (32×512·512×512):"
                 f" {peak:.1f} GFLOP/s → {100 * achieved / peak:.0f}% of it"
             )
+        record[net] = rec
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(record, indent=2))
+        print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
