@@ -1,0 +1,120 @@
+"""Where a DoubleDQN training step spends its time, component by component.
+
+Run::
+
+    python benchmarks/profile_train_step.py [--reps 2000] [--out results/benchmarks/profile.json]
+
+Times, in µs per call on one thread: the mini-batch sample, the online forward over
+``cat(s, s')``, the target forward, the whole update (hand-written passes and autograd),
+the greedy action for one observation, one env step, and a whole ``learn()`` step. The
+difference between the last and the sum of the parts is SB3's rollout loop and callbacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import truck_lanes  # noqa: F401
+from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+
+
+def per_call_us(fn: Callable[[], Any], reps: int) -> float:
+    for _ in range(min(reps // 10, 200)):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t0) / reps * 1e6
+
+
+def profile(net: str, reps: int) -> dict[str, float]:
+    env = gym.make("TruckHighway-v0", agent="agent2")
+    model = DoubleDQN(
+        env=env,
+        policy_kwargs=net_policy_kwargs(net),
+        learning_starts=3000,
+        buffer_size=50_000,
+        seed=0,
+    )
+    model.learn(3000)  # fills the buffer with random-action transitions, no update yet
+    batch = model.replay_buffer.sample_tensors(32)  # type: ignore[union-attr]
+    obs, _, next_obs, _, _ = batch
+    m_on, m_tg = model._m_online, model._m_target
+    assert m_on is not None and m_tg is not None
+    auto = DoubleDQN(
+        env=gym.make("TruckHighway-v0", agent="agent2"),
+        manual_grad=False,
+        policy_kwargs=net_policy_kwargs(net),
+        learning_starts=10,
+        seed=0,
+    )
+
+    def autograd_update() -> None:
+        loss = auto._loss(batch)
+        auto.policy.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        auto.policy.optimizer.step()
+
+    one_obs = obs[:1].numpy()
+    step_env = gym.make("TruckHighway-v0", agent="agent2")
+    step_env.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def env_step() -> None:
+        _, _, term, trunc, _ = step_env.step(int(rng.integers(6)))
+        if term or trunc:
+            step_env.reset()
+
+    with th.no_grad():
+        out = {
+            "sample_batch": per_call_us(lambda: model.replay_buffer.sample_tensors(32), reps),  # type: ignore[union-attr]
+            "online_forward_cat_s_s1": per_call_us(
+                lambda: m_on.forward(th.cat((obs, next_obs))), reps
+            ),
+            "target_forward": per_call_us(lambda: m_tg.q_values(next_obs), reps),
+        }
+    out["update_manual"] = per_call_us(lambda: model._manual_update(batch), reps)
+    out["update_autograd"] = per_call_us(autograd_update, reps)
+    out["greedy_action"] = per_call_us(lambda: model.greedy_actions(one_obs), reps)
+    out["env_step"] = per_call_us(env_step, reps)
+    n = max(reps, 2000)
+    t0 = time.perf_counter()
+    model.learn(n, reset_num_timesteps=False)
+    out["learn_step_total"] = (time.perf_counter() - t0) / n * 1e6
+    out["rollout_loop_and_callbacks"] = out["learn_step_total"] - (
+        out["update_manual"] + out["sample_batch"] + out["env_step"] + out["greedy_action"]
+    )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=2000)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    th.set_num_threads(1)
+    th.set_flush_denormal(True)
+    result: dict[str, Any] = {
+        "command": "python benchmarks/profile_train_step.py "
+        f"--reps {args.reps}" + (f" --out {args.out}" if args.out else "")
+    }
+    for net in ("cnn", "fcnn"):
+        result[net] = profile(net, args.reps if net == "cnn" else max(args.reps // 4, 200))
+        print(f"[{net}] µs per call: " + ", ".join(f"{k} {v:.0f}" for k, v in result[net].items()))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
