@@ -63,12 +63,15 @@ def test_bad_values_fail_with_the_field(tmp_path: Path) -> None:
 
 
 def test_cli_typo_fails_at_compose_time(tmp_path: Path) -> None:
+    repo = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(repo)}
     proc = subprocess.run(
         [sys.executable, "-m", "truck_lanes.evaluate", "polcy=stay"],
         capture_output=True,
         text=True,
         cwd=tmp_path,
+        env=env,
     )
     assert proc.returncode != 0
-    assert "polcy" in proc.stderr
+    assert "Key 'polcy' not in 'EvaluateConfig'" in proc.stdout + proc.stderr
     assert not any(tmp_path.iterdir())  # nothing written
