@@ -119,17 +119,23 @@ def pack_params(params: SimParams) -> np.ndarray:
 
 
 @njit(cache=True)
+def body_box(
+    x: float, y: float, psi: float, front: float, rear: float, half_width: float
+) -> tuple[float, float, float, float, float]:
+    """Box ``(cx, cy, psi, half_length, half_width)`` of one body.
+
+    The body reaches ``front`` ahead of and ``rear`` behind its reference point ``(x, y)``
+    along its heading ``psi``.
+    """
+    off = 0.5 * (front - rear)
+    return x + off * math.cos(psi), y + off * math.sin(psi), psi, 0.5 * (front + rear), half_width
+
+
+@njit(cache=True)
 def tractor_box(veh: np.ndarray, b: int, p: np.ndarray) -> tuple[float, float, float, float, float]:
-    """Tractor box ``(cx, cy, psi, half_length, half_width)``."""
-    psi = veh[b, 0, V_PSI]
-    off = 0.5 * (p[P_TR_FRONT] - p[P_TR_REAR])
-    hl = 0.5 * (p[P_TR_FRONT] + p[P_TR_REAR])
-    return (
-        veh[b, 0, V_X] + off * math.cos(psi),
-        veh[b, 0, V_Y] + off * math.sin(psi),
-        psi,
-        hl,
-        p[P_TRUCK_HW],
+    """Tractor box, about the rear axle."""
+    return body_box(
+        veh[b, 0, V_X], veh[b, 0, V_Y], veh[b, 0, V_PSI], p[P_TR_FRONT], p[P_TR_REAR], p[P_TRUCK_HW]
     )
 
 
@@ -137,16 +143,9 @@ def tractor_box(veh: np.ndarray, b: int, p: np.ndarray) -> tuple[float, float, f
 def trailer_box(
     veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray
 ) -> tuple[float, float, float, float, float]:
-    """Semitrailer box ``(cx, cy, psi, half_length, half_width)``; kingpin on the rear axle."""
-    psi = ego[b, E_PSI2]
-    off = 0.5 * (p[P_TL_FRONT] - p[P_TL_REAR])
-    hl = 0.5 * (p[P_TL_FRONT] + p[P_TL_REAR])
-    return (
-        veh[b, 0, V_X] + off * math.cos(psi),
-        veh[b, 0, V_Y] + off * math.sin(psi),
-        psi,
-        hl,
-        p[P_TRUCK_HW],
+    """Semitrailer box, about the kingpin on the tractor's rear axle."""
+    return body_box(
+        veh[b, 0, V_X], veh[b, 0, V_Y], ego[b, E_PSI2], p[P_TL_FRONT], p[P_TL_REAR], p[P_TRUCK_HW]
     )
 
 
