@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -116,9 +117,17 @@ class EvalResult:
 
 
 def run_episodes(
-    policy: Policy, params: SimParams, seeds: np.ndarray, progress: bool = False
+    policy: Policy,
+    params: SimParams,
+    seeds: np.ndarray,
+    progress: bool = False,
+    on_decision: Callable[[BatchedSim, np.ndarray, np.ndarray], None] | None = None,
 ) -> EpisodeStats:
-    """Run one episode per seed with ``policy``, all in one batch, until each ends."""
+    """Run one episode per seed with ``policy``, all in one batch, until each ends.
+
+    ``on_decision(sim, rows, actions)``, if given, sees every decision before it is applied
+    (for analyses such as ``experiments/collision_analysis.py``).
+    """
     n = len(seeds)
     sim = BatchedSim(params, n)
     for i, s in enumerate(seeds):
@@ -138,6 +147,8 @@ def run_episodes(
                 f"policy {policy.name!r} returned invalid actions for "
                 f"{policy.agent}: expected {active.size} values in 0..{n_actions - 1}"
             )
+        if on_decision is not None:
+            on_decision(sim, active, actions)
         counts += np.bincount(actions, minlength=n_actions)
         steps += active.size
         sim.command(active, table.lateral[actions], table.accel[actions], table.use_idm[actions])
