@@ -98,6 +98,7 @@ def analyse(model: Path, env: str, n: int) -> tuple[pd.DataFrame, dict[str, floa
                 "other_oncoming": bool(sim.veh[b, j, V_DIR] < 0),
                 "ego_lane": int(sim.ego[b, E_LANE]),
                 "setpoint_lane": int(sim.ego[b, E_SET]),
+                "lane_change_in_progress": bool(sim.ego[b, E_LC] != 0.0),
                 "last_actions": " ".join(last[int(b)]),
             }
         )
@@ -144,7 +145,7 @@ def main() -> None:
         md += [
             table.to_markdown(floatfmt=".2f"),
             "",
-            "Every crash:",
+            "Every failed episode:",
             "",
             crashes.drop(columns=["model"]).to_markdown(index=False, floatfmt=".2f"),
         ]

@@ -1,0 +1,4 @@
+- agent=agent1
+- net=cnn
+- env=highway
+- seed=0

@@ -1,0 +1,4 @@
+- agent=agent2
+- net=cnn
+- env=highway
+- seed=0
