@@ -9,12 +9,13 @@ run directories, e.g. a whole sweep ``multirun/paper_highway``. ``DEST`` is the 
 root, normally ``results/runs``. Per run it copies
 
 - ``evaluations.csv``,
+- ``run.log`` (the progress lines and the closing summary with the run's wall time),
 - ``.hydra/config.yaml`` and ``.hydra/overrides.yaml``,
 - for CNN agents, the final model: ``final_model.zip``, else the ``model_<steps>.zip`` with the
   most steps (the FCNN models are about 70x larger and are left out),
 
 and writes ``COMMAND.txt`` with the command that reproduces the run, rebuilt from
-``.hydra/overrides.yaml`` and ``.hydra/hydra.yaml``. TensorBoard events, replay buffers, logs
+``.hydra/overrides.yaml`` and ``.hydra/hydra.yaml``. TensorBoard events, replay buffers
 and every other file stay behind.
 """
 
@@ -140,6 +141,8 @@ def collect_run(run_dir: Path, dest_root: Path, *, force: bool = False) -> Path:
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
     shutil.copy2(run_dir / EVALUATIONS_CSV, dest / EVALUATIONS_CSV)
+    if (run_dir / "run.log").is_file():
+        shutil.copy2(run_dir / "run.log", dest / "run.log")
     for name in _COPIED_HYDRA_FILES:
         src = run_dir / ".hydra" / name
         if src.is_file():

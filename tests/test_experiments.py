@@ -418,6 +418,7 @@ def test_collect_copies_the_right_files(runs_root: Path, tmp_path: Path) -> None
     files = {p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()}
     assert files == {
         "evaluations.csv",
+        "run.log",
         ".hydra/config.yaml",
         ".hydra/overrides.yaml",
         "final_model.zip",
