@@ -14,8 +14,9 @@ and writes ``<out_dir>/eval_<policy>_<env>.csv`` (one summary row) and
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import hydra
 import numpy as np
@@ -44,6 +45,21 @@ class EvaluateConfig:
     out_dir: str = "."
     """Where the CSV files go (relative to the current folder)."""
     progress: bool = True
+    # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
+    defaults: list[Any] = field(
+        default_factory=lambda: [
+            "_self_",
+            {"override hydra/job_logging": "disabled"},
+            {"override hydra/hydra_logging": "disabled"},
+        ]
+    )
+    hydra: Any = field(
+        default_factory=lambda: {
+            "run": {"dir": "."},
+            "output_subdir": None,
+            "job": {"chdir": False},
+        }
+    )
 
 
 _cs = ConfigStore.instance()
@@ -106,21 +122,9 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
 
 
 @hydra.main(version_base="1.3", config_path=None, config_name="evaluate_config")
-def _main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point (``truck-lanes-evaluate``): see the module docstring."""
     run(cfg)
-
-
-def main() -> None:
-    """Console entry point; Hydra writes no run folder or log files for this command."""
-    import sys
-
-    sys.argv += [
-        "hydra.run.dir=.",
-        "hydra.output_subdir=null",
-        "hydra/job_logging=disabled",
-        "hydra/hydra_logging=disabled",
-    ]
-    _main()
 
 
 if __name__ == "__main__":
