@@ -24,9 +24,9 @@ import pandas as pd
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
+from truck_lanes.cli_common import build_policy, quiet_defaults, quiet_hydra
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
 from truck_lanes.envs.truck_env import SCENARIOS
-from truck_lanes.policy_spec import build_policy
 
 
 @dataclass
@@ -46,20 +46,8 @@ class EvaluateConfig:
     """Where the CSV files go (relative to the current folder)."""
     progress: bool = True
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
-    defaults: list[Any] = field(
-        default_factory=lambda: [
-            "_self_",
-            {"override hydra/job_logging": "disabled"},
-            {"override hydra/hydra_logging": "disabled"},
-        ]
-    )
-    hydra: Any = field(
-        default_factory=lambda: {
-            "run": {"dir": "."},
-            "output_subdir": None,
-            "job": {"chdir": False},
-        }
-    )
+    defaults: list[Any] = field(default_factory=quiet_defaults)
+    hydra: Any = field(default_factory=quiet_hydra)
 
 
 _cs = ConfigStore.instance()

@@ -22,9 +22,9 @@ import hydra
 import numpy as np
 from hydra.core.config_store import ConfigStore
 
+from truck_lanes.cli_common import build_policy, quiet_defaults, quiet_hydra
 from truck_lanes.envs import ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
-from truck_lanes.policy_spec import build_policy
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -47,20 +47,8 @@ class RenderConfig:
     """Frames per second of the video; one frame is one 1 s decision."""
     max_steps: int | None = None
     """Stop after this many decisions; ``None`` runs to the episode's end."""
-    defaults: list[Any] = field(
-        default_factory=lambda: [
-            "_self_",
-            {"override hydra/job_logging": "disabled"},
-            {"override hydra/hydra_logging": "disabled"},
-        ]
-    )
-    hydra: Any = field(
-        default_factory=lambda: {
-            "run": {"dir": "."},
-            "output_subdir": None,
-            "job": {"chdir": False},
-        }
-    )
+    defaults: list[Any] = field(default_factory=quiet_defaults)
+    hydra: Any = field(default_factory=quiet_hydra)
 
 
 ConfigStore.instance().store(name="render", node=RenderConfig)

@@ -1,8 +1,9 @@
-"""Turn a command-line policy spec into a policy: a scripted driver or a trained model."""
+"""Shared pieces of the one-shot command lines (``evaluate``, ``render``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
 
@@ -19,3 +20,17 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
 
         return load_policy(spec)
     return make_policy(spec, scenario, agent, seed=seed)
+
+
+def quiet_defaults() -> list[Any]:
+    """Hydra defaults list that turns off Hydra's own logging and log files."""
+    return [
+        "_self_",
+        {"override hydra/job_logging": "disabled"},
+        {"override hydra/hydra_logging": "disabled"},
+    ]
+
+
+def quiet_hydra() -> dict[str, Any]:
+    """Hydra settings for a command that writes only its own outputs, in the caller's folder."""
+    return {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}
