@@ -25,7 +25,6 @@ from truck_lanes.sim.layout import (
     E_IDM,
     E_LANE,
     E_LC,
-    E_LC_TIME,
     E_NEAR,
     E_NEAR_COUNT,
     E_OFF,
@@ -244,7 +243,6 @@ def advance(
                     )
                     veh[b, j, V_X], veh[b, j, V_Y] = x, y
             ego[b, E_TIME] += dt
-            ego[b, E_LC_TIME] += dt
             ego[b, E_DIST] = veh[b, 0, V_X] - ego[b, E_X0]
 
             # Lane-change completion (SPEC §1): front-axle error and tractor heading.
@@ -307,7 +305,6 @@ def command(
                 continue
             ego[b, E_SET] = target
             ego[b, E_LC] = 1.0
-            ego[b, E_LC_TIME] = 0.0
         ego[b, E_IDM] = 1.0 if use_idm[r] else 0.0
         ego[b, E_ACMD] = accel[r]
 
@@ -480,15 +477,6 @@ class BatchedSim:
         out = np.zeros(len(rows), dtype=np.int64)
         mobil_decide(self.veh, self.ego, rows, self.p, out)
         return out
-
-    # Read-only views for envs, policies and tests.
-    def speed(self, row: int) -> float:
-        """Ego speed [m/s]."""
-        return float(self.veh[row, 0, V_V])
-
-    def distance(self, row: int) -> float:
-        """Distance driven by the ego [m]."""
-        return float(self.ego[row, E_DIST])
 
     def scene(self, row: int) -> Scene:
         """Geometry of ``row`` for rendering."""

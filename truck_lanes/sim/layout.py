@@ -41,11 +41,10 @@ V_COLS = 10
     E_NEAR,
     E_DONE,
     E_LANE,
-    E_LC_TIME,
     E_NEAR_COUNT,
     E_COLL_WITH,
-) = range(17)
-E_COLS = 17
+) = range(16)
+E_COLS = 16
 
 # Packed parameters.
 (
