@@ -96,6 +96,12 @@ def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float,
     kw = common_kwargs(net, impl, warmup)
     if kind == "double_dqn":
         model: DQN = DoubleDQN(env=make_env(), exploration_steps=500_000, **kw)
+    elif kind == "double_dqn_compiled":
+        # What `python -m truck_lanes.run` uses (train.compile_update=true); the compile
+        # happens at the first update, inside the warm-up, before the timer starts.
+        model = DoubleDQN(
+            env=make_env(), exploration_steps=500_000, compile_update=True, **kw
+        )
     elif kind == "double_dqn_autograd":
         # The same algorithm with torch autograd instead of the hand-written passes.
         model = DoubleDQN(env=make_env(), exploration_steps=500_000, manual_grad=False, **kw)
@@ -103,8 +109,9 @@ def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float,
         model = DQN(
             "MlpPolicy", make_env(), exploration_fraction=0.25, exploration_final_eps=0.1, **kw
         )
-    timer = Timer(warmup + 1)
-    model.learn(warmup + steps, callback=timer)
+    # The timer starts 200 updates after learning starts: past any compile.
+    timer = Timer(warmup + 200)
+    model.learn(warmup + 200 + steps, callback=timer)
     return timer.steps_per_second, model
 
 
@@ -185,6 +192,17 @@ def main() -> None:
             "projected_2m_min": total / 60,
             "projected_end_to_end_steps_per_s": PAPER_STEPS / total,
         }
+        comp, cmodel = run("double_dqn_compiled", net, "linear", steps, args.warmup)
+        t_eval_c = eval_time(cmodel)
+        total_c = projected(comp, w_sps, t_eval_c)
+        rec.update(
+            double_dqn_compiled_train_steps_per_s=comp,
+            compiled_projected_2m_min=total_c / 60,
+        )
+        print(
+            f"[{net}] DoubleDQN, compiled update (the CLI default): {comp:,.0f} train steps/s;"
+            f" projected 2M-step run {total_c / 60:.1f} min"
+        )
         auto, _ = run("double_dqn_autograd", net, "linear", max(steps // 2, 1500), args.warmup)
         rec["double_dqn_autograd_train_steps_per_s"] = auto
         print(f"[{net}] DoubleDQN with autograd (manual_grad=False): {auto:,.0f} train steps/s")

@@ -137,6 +137,23 @@ class PaperReplayBuffer(ReplayBuffer):
     def _upper(self) -> int:
         return (self.buffer_size if self.full else self.pos) * self.n_envs
 
+    def sample_indices(self, batch_size: int) -> th.Tensor:
+        """Indices of a uniform mini-batch (with replacement) into :meth:`storage`."""
+        upper = self._upper()
+        if upper == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        return th.randint(upper, (batch_size,))
+
+    def storage(self) -> TensorBatch:
+        """The whole storage as CPU tensors sharing memory with the buffer, one row per slot.
+
+        ``storage()[k].index_select(0, sample_indices(n))`` is what :meth:`sample_tensors`
+        returns (on the CPU).
+        """
+        return TensorBatch(
+            self._obs_t, self._actions_t, self._next_obs_t, self._terminals_t, self._rewards_t
+        )
+
     def sample_tensors(self, batch_size: int) -> TensorBatch:
         """Sample a uniform mini-batch (with replacement) as plain tensors.
 
@@ -146,10 +163,7 @@ class PaperReplayBuffer(ReplayBuffer):
         Returns:
             The batch; ``dones`` already excludes bootstrapped time-outs.
         """
-        upper = self._upper()
-        if upper == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        idx = th.randint(upper, (batch_size,))
+        idx = self.sample_indices(batch_size)
         batch = TensorBatch(
             self._obs_t.index_select(0, idx),
             self._actions_t.index_select(0, idx),

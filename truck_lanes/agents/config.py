@@ -112,6 +112,10 @@ class TrainConfig:
     """Gradient-norm clipping; None (the paper) = no clipping."""
     drop_last_transition: bool = True
     """The paper's replay rule: do not store the last transition of a successful episode."""
+    compile_update: bool = True
+    """``torch.compile`` each whole update: the same results, about 1.5x faster CNN training
+    on a CPU, after 10-40 s of compiling. Needs a C++ compiler; without one, training goes
+    on uncompiled with a warning. See DoubleDQN."""
 
     def __post_init__(self) -> None:
         for name in (

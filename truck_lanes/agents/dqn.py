@@ -38,7 +38,14 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
-from truck_lanes.agents.manual import FlatParams, ManualQNet, UnsupportedNet, rmsprop_step
+from truck_lanes.agents.manual import (
+    FlatParams,
+    FusedUpdate,
+    ManualQNet,
+    UnsupportedNet,
+    bind_rmsprop_state,
+    rmsprop_step,
+)
 
 RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
 """Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
@@ -56,6 +63,21 @@ def paper_policy_kwargs(policy_kwargs: dict[str, Any] | None = None) -> dict[str
         kwargs["optimizer_class"] = th.optim.RMSprop
         kwargs["optimizer_kwargs"] = {**RMSPROP_KWARGS, **kwargs.get("optimizer_kwargs", {})}
     return kwargs
+
+
+class PaperDQNPolicy(DQNPolicy):
+    """SB3's MLP ``DQNPolicy`` whose ``set_training_mode`` skips a switch to the mode it is in.
+
+    SB3 calls ``set_training_mode(False)`` before every rollout (with ``train_freq = 1``, every
+    env step); the recursive ``Module.train`` costs about 40 µs there, for networks that
+    have no dropout or batch norm to switch.
+    """
+
+    def set_training_mode(self, mode: bool) -> None:
+        """Put the policy in training (True) or evaluation (False) mode, if not there yet."""
+        if self.training == mode and self.q_net.training == mode:
+            return
+        super().set_training_mode(mode)
 
 
 class DoubleDQN(DQN):
@@ -102,10 +124,19 @@ class DoubleDQN(DQN):
         manual_grad: compute forward and backward passes by hand
             (:mod:`truck_lanes.agents.manual`; the same gradients, far fewer ops); None = when
             the network is supported, False = always autograd.
+        compile_update: with the hand-written passes, plain RMSprop and a CPU device, run
+            each whole update (batch gather, both forwards, target, backward, RMSprop) as
+            one ``torch.compile``-d function (:class:`~truck_lanes.agents.manual.FusedUpdate`):
+            the same mathematics, about 2.5x faster per update, after a compile of
+            20-40 s at the first update. Needs a C++ compiler; if compiling fails, training
+            goes on uncompiled with a warning.
         _init_setup_model: SB3's constructor contract (load passes False).
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = DQN.policy_aliases
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        **DQN.policy_aliases,
+        "MlpPolicy": PaperDQNPolicy,
+    }
 
     def __init__(
         self,
@@ -137,6 +168,7 @@ class DoubleDQN(DQN):
         device: th.device | str = "auto",
         fuse_next_forward: bool | None = None,
         manual_grad: bool | None = None,
+        compile_update: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
         if exploration_steps <= 0:
@@ -181,6 +213,7 @@ class DoubleDQN(DQN):
         self.exploration_steps = exploration_steps
         self.fuse_next_forward = fuse_next_forward
         self.manual_grad = manual_grad
+        self.compile_update = compile_update
         if _init_setup_model:
             self._setup_model()
 
@@ -193,11 +226,13 @@ class DoubleDQN(DQN):
         self._fuse = bool(n_params < FUSE_MAX_PARAMS) if fuse is None else bool(fuse)
         self._m_online: ManualQNet | None = None
         self._m_target: ManualQNet | None = None
+        self._fused: FusedUpdate | None = None
         if getattr(self, "manual_grad", None) is not False:
             try:
                 self._m_online = ManualQNet(self.q_net)
                 self._m_target = ManualQNet(self.q_net_target)
                 self._flat = FlatParams(self._m_online.params)
+                self._flat_target = FlatParams(self._m_target.params)
             except UnsupportedNet:
                 if self.manual_grad:
                     raise
@@ -331,6 +366,31 @@ class DoubleDQN(DQN):
             self.policy.optimizer.step()
         return F.smooth_l1_loss(q_taken, target, beta=1.0)
 
+    def _fused_update(self) -> FusedUpdate | None:
+        """The whole-update function where it applies (see ``compile_update``), else None."""
+        if (
+            not getattr(self, "compile_update", False)
+            or self._m_online is None
+            or self.device.type != "cpu"
+            or not isinstance(self.replay_buffer, PaperReplayBuffer)
+        ):
+            return None
+        group = bind_rmsprop_state(self.policy.optimizer, self._flat)
+        if group is None:
+            return None
+        key = (float(group["alpha"]), float(group["eps"]), self.max_grad_norm)
+        if self._fused is None or self._fused.key() != key:
+            self._fused = FusedUpdate(
+                self._m_online.spec,
+                [tuple(p.shape) for p in self._flat.params],
+                gamma=self.gamma,
+                alpha=key[0],
+                eps=key[1],
+                max_grad_norm=self.max_grad_norm,
+                compile=True,
+            )
+        return self._fused
+
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """Do ``gradient_steps`` Double DQN updates on uniform mini-batches."""
         self._update_learning_rate(self.policy.optimizer)
@@ -342,6 +402,20 @@ class DoubleDQN(DQN):
         )
         optimizer = self.policy.optimizer
         loss = th.zeros(())
+        if self._m_online is not None:
+            self._flat.ensure_bound()
+            self._flat_target.ensure_bound()
+        fused = self._fused_update()
+        if fused is not None:
+            assert isinstance(buffer, PaperReplayBuffer)
+            storage = buffer.storage()
+            lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
+            steps = [optimizer.state[p]["step"] for p in self._flat.params]
+            flat, target = self._flat, self._flat_target
+            for _ in range(gradient_steps):
+                idx = buffer.sample_indices(batch_size)
+                loss = fused(flat.flat, flat.square_avg, target.flat, storage, idx, lr, steps)
+            gradient_steps = 0
         for _ in range(gradient_steps):
             batch = sample(batch_size)
             if self._m_online is not None:
@@ -358,4 +432,12 @@ class DoubleDQN(DQN):
         self.logger.record("train/loss", loss.item())
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_fuse", "_m_online", "_m_target", "_flat"]
+        return [
+            *super()._excluded_save_params(),
+            "_fuse",
+            "_m_online",
+            "_m_target",
+            "_flat",
+            "_flat_target",
+            "_fused",
+        ]

@@ -15,14 +15,18 @@ DoubleDQN falls back to autograd.
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch as th
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
 from truck_lanes.agents.networks import N_EGO, N_VEHICLE_FEATURES, VehicleConvExtractor
+
+log = logging.getLogger(__name__)
 
 _threshold_backward = th.ops.aten.threshold_backward.default
 
@@ -41,6 +45,90 @@ class Cache(NamedTuple):
     """The input of each head Linear; entries after the first are post-ReLU."""
 
 
+class NetSpec(NamedTuple):
+    """The shape facts :func:`q_forward` and :func:`q_backward` need besides the parameters."""
+
+    conv: bool
+    """The features extractor is a :class:`VehicleConvExtractor` (else a flatten)."""
+    n_vehicles: int
+    """Vehicles the extractor pools over (0 without it)."""
+    n_linears: int
+    """Linear layers of the head."""
+
+
+def q_forward(spec: NetSpec, params: Sequence[th.Tensor], x: th.Tensor) -> tuple[th.Tensor, Cache]:
+    """Q-values of a (N, obs_dim) batch, plus the cache for :func:`q_backward`.
+
+    ``params`` are in ``QNetwork.parameters()`` order (extractor, then head; weight before
+    bias). Pure tensor code, so that ``torch.compile`` can trace it.
+    """
+    conv = None
+    i = 0
+    if spec.conv:
+        w1, b1, w2, b2 = params[:4]
+        i = 4
+        n = x.shape[0]
+        v = x[:, N_EGO:].reshape(n * spec.n_vehicles, N_VEHICLE_FEATURES)
+        h1 = th.addmm(b1, v, w1.t()).relu_()
+        h2 = th.addmm(b2, h1, w2.t()).relu_()
+        pooled = h2.view(n, spec.n_vehicles, -1).amax(dim=1)
+        a = th.cat((pooled, x[:, :N_EGO]), dim=1)
+        conv = (v, h1, h2, pooled)
+    else:
+        a = x
+    acts = [a]
+    last = spec.n_linears - 1
+    for k in range(spec.n_linears):
+        a = th.addmm(params[i + 2 * k + 1], a, params[i + 2 * k].t())
+        if k < last:
+            a = a.relu_()
+            acts.append(a)
+    return a, Cache(x, conv, acts)
+
+
+def q_backward(
+    spec: NetSpec, params: Sequence[th.Tensor], cache: Cache, dq: th.Tensor
+) -> list[th.Tensor]:
+    """Gradients of the parameters for dL/dQ = ``dq`` on the first ``len(dq)`` rows.
+
+    Rows of the cached batch after ``len(dq)`` (e.g. the s' half of a fused
+    ``cat(s, s')`` forward) get no gradient and cost nothing here. The gradients come in
+    ``params`` order.
+    """
+    b = dq.shape[0]
+    i0 = 4 if spec.conv else 0
+    grads: list[th.Tensor] = []
+    g = dq
+    for k in range(spec.n_linears - 1, -1, -1):
+        a_in = cache.acts[k][:b]
+        grads.append(g.sum(0))  # bias
+        grads.append(g.t().mm(a_in))  # weight
+        if k > 0 or spec.conv:
+            g = g.mm(params[i0 + 2 * k])
+            if k > 0:
+                g = _threshold_backward(g, a_in, 0)
+    if spec.conv:
+        assert cache.conv is not None
+        v, h1, h2, pooled = cache.conv
+        w2 = params[2]
+        nv = spec.n_vehicles
+        f2 = h2.shape[1]
+        # amax's gradient, as autograd defines it: shared equally among tied maxima.
+        # (max(dim) with indices would be 7x slower here; ties carry equal inputs, so
+        # either choice gives the same parameter gradients.)
+        winners = (h2[: b * nv].view(b, nv, f2) == pooled[:b].unsqueeze(1)).to(g.dtype)
+        share = g[:, :f2] / winners.sum(1)
+        dh2 = winners.mul_(share.unsqueeze(1)).view(b * nv, f2)
+        dh2 = _threshold_backward(dh2, h2[: b * nv], 0)
+        grads.append(dh2.sum(0))
+        grads.append(dh2.t().mm(h1[: b * nv]))
+        dh1 = _threshold_backward(dh2.mm(w2), h1[: b * nv], 0)
+        grads.append(dh1.sum(0))
+        grads.append(dh1.t().mm(v[: b * nv]))
+    grads.reverse()  # weight before bias, extractor before head: parameters() order
+    return grads
+
+
 class ManualQNet:
     """Forward/backward by hand for one SB3 QNetwork (see the module doc).
 
@@ -54,11 +142,9 @@ class ManualQNet:
     def __init__(self, q_network: nn.Module) -> None:
         ext = q_network.features_extractor
         if isinstance(ext, VehicleConvExtractor):
-            self.conv: tuple[nn.Linear, nn.Linear] | None = (ext.conv1, ext.conv2)
-            self.n_vehicles = ext.n_vehicles
+            conv, n_vehicles = True, ext.n_vehicles
         elif isinstance(ext, FlattenExtractor):
-            self.conv = None
-            self.n_vehicles = 0
+            conv, n_vehicles = False, 0
         else:
             raise UnsupportedNet(f"features extractor {type(ext).__name__}")
         layers = list(q_network.q_net)  # type: ignore[arg-type]  # an nn.Sequential
@@ -71,81 +157,24 @@ class ManualQNet:
             or not all(isinstance(m, nn.ReLU) for m in relus)
         ):
             raise UnsupportedNet(f"head {q_network.q_net}")
-        self.linears: list[nn.Linear] = linears
+        self.spec = NetSpec(conv, n_vehicles, len(linears))
         # Gradients are returned in the order of q_network.parameters().
         self.params = list(q_network.parameters())
-
-    # ----------------------------------------------------------------- forward
 
     @th.no_grad()
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, Cache]:
         """Q-values of a (N, obs_dim) batch, plus the cache for :meth:`backward`."""
-        conv = None
-        if self.conv is not None:
-            c1, c2 = self.conv
-            n = x.shape[0]
-            v = x[:, N_EGO:].reshape(n * self.n_vehicles, N_VEHICLE_FEATURES)
-            h1 = th.addmm(c1.bias, v, c1.weight.t()).relu_()
-            h2 = th.addmm(c2.bias, h1, c2.weight.t()).relu_()
-            pooled = h2.view(n, self.n_vehicles, -1).amax(dim=1)
-            a = th.cat((pooled, x[:, :N_EGO]), dim=1)
-            conv = (v, h1, h2, pooled)
-        else:
-            a = x
-        acts = [a]
-        last = len(self.linears) - 1
-        for i, lin in enumerate(self.linears):
-            a = th.addmm(lin.bias, a, lin.weight.t())
-            if i < last:
-                a = a.relu_()
-                acts.append(a)
-        return a, Cache(x, conv, acts)
+        return q_forward(self.spec, self.params, x)
 
     @th.no_grad()
     def q_values(self, x: th.Tensor) -> th.Tensor:
         """Q-values only."""
-        return self.forward(x)[0]
-
-    # ----------------------------------------------------------------- backward
+        return q_forward(self.spec, self.params, x)[0]
 
     @th.no_grad()
     def backward(self, cache: Cache, dq: th.Tensor) -> list[th.Tensor]:
-        """Gradients of the parameters for dL/dQ = ``dq`` on the first ``len(dq)`` rows.
-
-        Rows of the cached batch after ``len(dq)`` (e.g. the s' half of a fused
-        ``cat(s, s')`` forward) get no gradient and cost nothing here.
-        """
-        b = dq.shape[0]
-        grads: list[th.Tensor] = []
-        g = dq
-        for i in range(len(self.linears) - 1, -1, -1):
-            a_in = cache.acts[i][:b]
-            grads.append(g.sum(0))  # bias
-            grads.append(g.t().mm(a_in))  # weight
-            if i > 0 or self.conv is not None:
-                g = g.mm(self.linears[i].weight)
-                if i > 0:
-                    g = _threshold_backward(g, a_in, 0)
-        if self.conv is not None:
-            assert cache.conv is not None
-            v, h1, h2, pooled = cache.conv
-            c2 = self.conv[1]
-            k = self.n_vehicles
-            f2 = h2.shape[1]
-            # amax's gradient, as autograd defines it: shared equally among tied maxima.
-            # (max(dim) with indices would be 7x slower here; ties carry equal inputs, so
-            # either choice gives the same parameter gradients.)
-            winners = (h2[: b * k].view(b, k, f2) == pooled[:b].unsqueeze(1)).to(g.dtype)
-            share = g[:, :f2] / winners.sum(1)
-            dh2 = winners.mul_(share.unsqueeze(1)).view(b * k, f2)
-            dh2 = _threshold_backward(dh2, h2[: b * k], 0)
-            grads.append(dh2.sum(0))
-            grads.append(dh2.t().mm(h1[: b * k]))
-            dh1 = _threshold_backward(dh2.mm(c2.weight), h1[: b * k], 0)
-            grads.append(dh1.sum(0))
-            grads.append(dh1.t().mm(v[: b * k]))
-        grads.reverse()  # weight before bias, extractor before head: parameters() order
-        return grads
+        """Gradients of the parameters for dL/dQ = ``dq`` (see :func:`q_backward`)."""
+        return q_backward(self.spec, self.params, cache, dq)
 
 
 class FlatParams:
@@ -158,12 +187,25 @@ class FlatParams:
     def __init__(self, params: Sequence[th.Tensor]) -> None:
         self.params = list(params)
         self.numel = [p.numel() for p in params]
-        self.flat = th.cat([p.detach().reshape(-1) for p in params])
+        self.flat = th.empty(0)
+        self._bind()
+        self.square_avg = th.zeros_like(self.flat)
+
+    def _bind(self) -> None:
+        self.flat = th.cat([p.detach().reshape(-1) for p in self.params])
         offset = 0
-        for p, n in zip(params, self.numel, strict=True):
+        for p, n in zip(self.params, self.numel, strict=True):
             p.data = self.flat[offset : offset + n].view_as(p)
             offset += n
-        self.square_avg = th.zeros_like(self.flat)
+
+    def ensure_bound(self) -> None:
+        """Re-share storage with the parameters if something (``copy.deepcopy``) split it.
+
+        Without this, updates to ``flat`` would silently stop reaching the parameters.
+        """
+        if self.params[0].data_ptr() != self.flat.data_ptr():
+            self._bind()
+            self.square_avg = self.square_avg.clone()
 
     def views(self, flat: th.Tensor) -> list[th.Tensor]:
         """``flat`` split into tensors shaped like the parameters (views)."""
@@ -172,6 +214,38 @@ class FlatParams:
     def cat(self, tensors: list[th.Tensor]) -> th.Tensor:
         """Parameter-shaped tensors as one flat tensor."""
         return th.cat([t.reshape(-1) for t in tensors])
+
+
+def bind_rmsprop_state(optimizer: th.optim.Optimizer, flat: FlatParams) -> dict[str, Any] | None:
+    """Keep ``torch.optim.RMSprop``'s state as views of ``flat.square_avg``.
+
+    Returns:
+        The optimizer's only param group, or None when the optimizer or its settings are
+        not plain RMSprop (no momentum, centring, weight decay or maximisation).
+    """
+    if type(optimizer) is not th.optim.RMSprop or len(optimizer.param_groups) != 1:
+        return None
+    group = optimizer.param_groups[0]
+    if (
+        group["momentum"] != 0
+        or group["centered"]
+        or group["weight_decay"] != 0
+        or group["maximize"]
+    ):
+        return None
+    state = optimizer.state
+    st0 = state.get(flat.params[0])
+    sq = flat.square_avg
+    if st0 is None or "square_avg" not in st0:
+        sq.zero_()
+        for p, v in zip(flat.params, flat.views(sq), strict=True):
+            state[p] = {"step": th.tensor(0.0), "square_avg": v}
+    elif st0["square_avg"].data_ptr() != sq.data_ptr():
+        # The state was replaced (load_state_dict): move it into the flat tensor.
+        sq.copy_(flat.cat([state[p]["square_avg"] for p in flat.params]))
+        for p, v in zip(flat.params, flat.views(sq), strict=True):
+            state[p] = {"step": state[p]["step"], "square_avg": v}
+    return group
 
 
 @th.no_grad()
@@ -186,31 +260,152 @@ def rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams, grad: th.Tenso
     Returns:
         False (and does nothing) when the optimizer or its settings are not that case.
     """
-    if type(optimizer) is not th.optim.RMSprop or len(optimizer.param_groups) != 1:
+    group = bind_rmsprop_state(optimizer, flat)
+    if group is None:
         return False
-    group = optimizer.param_groups[0]
-    if (
-        group["momentum"] != 0
-        or group["centered"]
-        or group["weight_decay"] != 0
-        or group["maximize"]
-    ):
-        return False
-    state = optimizer.state
-    p0 = flat.params[0]
-    st0 = state.get(p0)
     sq = flat.square_avg
-    if st0 is None or "square_avg" not in st0:
-        sq.zero_()
-        for p, v in zip(flat.params, flat.views(sq), strict=True):
-            state[p] = {"step": th.tensor(0.0), "square_avg": v}
-    elif st0["square_avg"].data_ptr() != sq.data_ptr():
-        # The state was replaced (load_state_dict): move it into the flat tensor.
-        sq.copy_(flat.cat([state[p]["square_avg"] for p in flat.params]))
-        for p, v in zip(flat.params, flat.views(sq), strict=True):
-            state[p] = {"step": state[p]["step"], "square_avg": v}
     alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
     sq.mul_(alpha).addcmul_(grad, grad, value=1.0 - alpha)
     flat.flat.addcdiv_(grad, sq.sqrt().add_(eps), value=-lr)
-    th._foreach_add_([state[p]["step"] for p in flat.params], 1.0)
+    count_rmsprop_step(optimizer, flat)
     return True
+
+
+def count_rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams) -> None:
+    """Advance RMSprop's per-parameter ``step`` counters by one."""
+    th._foreach_add_([optimizer.state[p]["step"] for p in flat.params], 1.0)
+
+
+class FusedUpdate:
+    """One whole Double DQN update as a single function, optionally ``torch.compile``-d.
+
+    Gathers the mini-batch from the replay storage, runs the online forward over
+    ``cat(s, s')`` and the target forward over s', forms the Double DQN target and the
+    gradient of the mean Huber loss (δ = 1), back-propagates by hand, optionally clips the
+    gradient norm, and applies RMSprop in place on the flat parameters and averages. The same
+    mathematics as :meth:`~truck_lanes.agents.dqn.DoubleDQN._manual_update`; compiled, the
+    ~60 small tensor ops become a handful of fused kernels.
+
+    Args:
+        spec: the network's shape facts.
+        shapes: parameter shapes in ``parameters()`` order.
+        gamma: discount γ.
+        alpha: RMSprop decay ρ.
+        eps: RMSprop ε (outside the root).
+        max_grad_norm: gradient-norm clipping; None = none.
+        compile: ``torch.compile`` the update (needs a C++ compiler at run time).
+    """
+
+    def __init__(
+        self,
+        spec: NetSpec,
+        shapes: Sequence[tuple[int, ...]],
+        *,
+        gamma: float,
+        alpha: float,
+        eps: float,
+        max_grad_norm: float | None,
+        compile: bool,
+    ) -> None:
+        self.spec = spec
+        self.shapes = [tuple(s) for s in shapes]
+        self.numel = [int(math.prod(s)) for s in self.shapes]
+        self.gamma, self.alpha, self.eps = float(gamma), float(alpha), float(eps)
+        self.max_grad_norm = max_grad_norm
+        self.compiled = compile
+        # cpp_wrapper: the compiled graph's glue code in C++ rather than Python, which is
+        # most of the remaining cost for tensors this small.
+        self._fn = (
+            th.compile(self._update, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+            if compile
+            else None
+        )
+
+    def _compile_failed(self, exc: Exception) -> None:
+        log.warning(
+            "torch.compile of the DQN update failed (%s: %s); training goes on uncompiled, "
+            "with the same results, only slower",
+            type(exc).__name__,
+            str(exc).splitlines()[0] if str(exc) else "",
+        )
+        self._fn = None
+        self.compiled = False
+
+    def key(self) -> tuple[float, float, float | None]:
+        """The settings baked into the update (a change needs a new FusedUpdate)."""
+        return (self.alpha, self.eps, self.max_grad_norm)
+
+    def _views(self, flat: th.Tensor) -> list[th.Tensor]:
+        out, offset = [], 0
+        for shape, n in zip(self.shapes, self.numel, strict=True):
+            out.append(flat[offset : offset + n].view(shape))
+            offset += n
+        return out
+
+    def _update(
+        self,
+        flat: th.Tensor,
+        square_avg: th.Tensor,
+        target_flat: th.Tensor,
+        storage: Sequence[th.Tensor],
+        idx: th.Tensor,
+        lr: th.Tensor,
+        steps: Sequence[th.Tensor],
+    ) -> th.Tensor:
+        obs_all, act_all, next_obs_all, done_all, rew_all = storage
+        obs = obs_all.index_select(0, idx)
+        actions = act_all.index_select(0, idx)
+        next_obs = next_obs_all.index_select(0, idx)
+        dones = done_all.index_select(0, idx)
+        rewards = rew_all.index_select(0, idx)
+        b = obs.shape[0]
+        params = self._views(flat)
+        q_all, cache = q_forward(self.spec, params, th.cat((obs, next_obs)))
+        q, next_q_online = q_all[:b], q_all[b:]
+        next_q_target = q_forward(self.spec, self._views(target_flat), next_obs)[0]
+        best = next_q_online.argmax(dim=1, keepdim=True)
+        target = rewards + self.gamma * (1.0 - dones) * next_q_target.gather(1, best)
+        q_taken = q.gather(1, actions)
+        td = q_taken - target
+        # d(mean Huber_δ=1)/dq = clip(td, −1, 1) / B: the paper's error clipping.
+        dq = th.zeros_like(q).scatter(1, actions, td.clamp(-1.0, 1.0) / b)
+        grad = th.cat([g.reshape(-1) for g in q_backward(self.spec, params, cache, dq)])
+        if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
+            grad = grad * (self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0)
+        square_avg.mul_(self.alpha).add_(grad * grad * (1.0 - self.alpha))
+        flat.sub_(lr * grad / (square_avg.sqrt() + self.eps))
+        for step in steps:
+            step.add_(1.0)
+        return th.nn.functional.smooth_l1_loss(q_taken, target, beta=1.0)
+
+    @th.no_grad()
+    def __call__(
+        self,
+        flat: th.Tensor,
+        square_avg: th.Tensor,
+        target_flat: th.Tensor,
+        storage: Sequence[th.Tensor],
+        idx: th.Tensor,
+        lr: th.Tensor,
+        steps: Sequence[th.Tensor],
+    ) -> th.Tensor:
+        """Do one update in place on ``flat``, ``square_avg`` and RMSprop's ``steps``.
+
+        Args:
+            flat: the online net's flat parameters.
+            square_avg: RMSprop's flat running average of squared gradients.
+            target_flat: the target net's flat parameters.
+            storage: the replay storage, see ``PaperReplayBuffer.storage``.
+            idx: (B,) mini-batch rows of the storage.
+            lr: 0-d learning rate.
+            steps: RMSprop's per-parameter step counters.
+
+        Returns:
+            The mini-batch's mean Huber loss (before the update).
+        """
+        if self._fn is not None:
+            try:
+                return self._fn(flat, square_avg, target_flat, storage, idx, lr, steps)
+            except Exception as exc:  # any compiler failure: run uncompiled
+                self._compile_failed(exc)
+        return self._update(flat, square_avg, target_flat, storage, idx, lr, steps)

@@ -94,6 +94,7 @@ def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
         exploration_final_eps=t.exploration_final_eps,
         max_grad_norm=t.max_grad_norm,
         drop_last_transition=t.drop_last_transition,
+        compile_update=t.compile_update,
         policy_kwargs=policy_kwargs,
         seed=cfg.seed,
         device=cfg.device,
