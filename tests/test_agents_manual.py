@@ -184,3 +184,26 @@ def test_policy_mode_switch_is_skipped_only_when_already_there():
     assert not m.q_net.training
     m.policy.set_training_mode(True)
     assert m.policy.training and m.q_net.training and m.q_net.q_net.training
+
+
+def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires():
+    m = trained("cnn")
+    f = _fused_copy(m, compile=False)
+    rng = np.random.default_rng(1)
+    f.exploration_rate = 0.0
+    for _ in range(5):
+        f._last_obs = rng.uniform(-1, 1, size=(1, 27)).astype(np.float32)
+        f.train(1, 32)
+        assert f._next_greedy is not None and f._next_greedy[0] is f._last_obs
+        expected = f.greedy_actions(f._last_obs)
+        np.testing.assert_array_equal(f._next_greedy[1], expected)
+        np.testing.assert_array_equal(f._sample_action(0)[0], expected)
+    # Parameters changed behind its back (as by set_parameters): the cache is not used.
+    q = f.q_net.q_net[-1]
+    with th.no_grad():
+        q.bias.copy_(th.arange(6.0) * 100.0)  # makes action 5 the greedy one
+    assert f._next_greedy[1][0] != 5 or f.greedy_actions(f._last_obs)[0] == 5
+    np.testing.assert_array_equal(f._sample_action(0)[0], [5])
+    # A new observation (a new env step) does not reuse it either.
+    f._last_obs = f._last_obs.copy()
+    np.testing.assert_array_equal(f._sample_action(0)[0], f.greedy_actions(f._last_obs))

@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
@@ -54,6 +55,12 @@ FUSE_MAX_PARAMS = 50_000
 """Below this many parameters the net is overhead-bound and ``cat(s, s')`` is one forward;
 above it the net is arithmetic-bound and s' goes through a separate no-grad forward, which
 saves the backward pass over the s' half. Either way the same numbers."""
+
+
+def flat_obs_shape(space: spaces.Space[Any]) -> tuple[int, ...]:
+    """The shape of one observation of a Box space."""
+    assert space.shape is not None
+    return tuple(space.shape)
 
 
 def paper_policy_kwargs(policy_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -227,6 +234,7 @@ class DoubleDQN(DQN):
         self._m_online: ManualQNet | None = None
         self._m_target: ManualQNet | None = None
         self._fused: FusedUpdate | None = None
+        self._next_greedy: tuple[Any, np.ndarray, int] | None = None
         if getattr(self, "manual_grad", None) is not False:
             try:
                 self._m_online = ManualQNet(self.q_net)
@@ -295,7 +303,15 @@ class DoubleDQN(DQN):
             action = np.array([self.action_space.sample() for _ in range(n_envs)])
         else:
             assert self._last_obs is not None
-            action = self.greedy_actions(self._last_obs)  # type: ignore[arg-type]
+            cached = self._next_greedy
+            if (
+                cached is not None
+                and cached[0] is self._last_obs
+                and cached[2] == self._param_version()
+            ):
+                action = cached[1]
+            else:
+                action = self.greedy_actions(self._last_obs)  # type: ignore[arg-type]
         return action, action
 
     # ----------------------------------------------------------------- learning
@@ -366,6 +382,14 @@ class DoubleDQN(DQN):
             self.policy.optimizer.step()
         return F.smooth_l1_loss(q_taken, target, beta=1.0)
 
+    def _param_version(self) -> int:
+        """Grows with every in-place change of the online parameters or their flat storage.
+
+        (A parameter whose ``.data`` is a view of the flat tensor keeps its own version
+        counter, so both are summed.)
+        """
+        return self._flat.flat._version + sum(p._version for p in self._flat.params)
+
     def _fused_update(self) -> FusedUpdate | None:
         """The whole-update function where it applies (see ``compile_update``), else None."""
         if (
@@ -412,9 +436,21 @@ class DoubleDQN(DQN):
             lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
             steps = [optimizer.state[p]["step"] for p in self._flat.params]
             flat, target = self._flat, self._flat_target
+            last_obs = self._last_obs
+            one_obs = (1, *flat_obs_shape(self.observation_space))
+            act_obs = (
+                th.as_tensor(last_obs, dtype=th.float32)
+                if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
+                else th.zeros(one_obs)
+            )
             for _ in range(gradient_steps):
                 idx = buffer.sample_indices(batch_size)
-                loss = fused(flat.flat, flat.square_avg, target.flat, storage, idx, lr, steps)
+                loss, action = fused(
+                    flat.flat, flat.square_avg, target.flat, storage, idx, lr, steps, act_obs
+                )
+            # The greedy action for the next step, valid while neither the observation
+            # nor the parameters change.
+            self._next_greedy = (last_obs, action.numpy(), self._param_version())
             gradient_steps = 0
         for _ in range(gradient_steps):
             batch = sample(batch_size)
@@ -440,4 +476,5 @@ class DoubleDQN(DQN):
             "_flat",
             "_flat_target",
             "_fused",
+            "_next_greedy",
         ]

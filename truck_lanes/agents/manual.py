@@ -351,7 +351,8 @@ class FusedUpdate:
         idx: th.Tensor,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
-    ) -> th.Tensor:
+        act_obs: th.Tensor,
+    ) -> tuple[th.Tensor, th.Tensor]:
         obs_all, act_all, next_obs_all, done_all, rew_all = storage
         obs = obs_all.index_select(0, idx)
         actions = act_all.index_select(0, idx)
@@ -376,7 +377,11 @@ class FusedUpdate:
         flat.sub_(lr * grad / (square_avg.sqrt() + self.eps))
         for step in steps:
             step.add_(1.0)
-        return th.nn.functional.smooth_l1_loss(q_taken, target, beta=1.0)
+        loss = th.nn.functional.smooth_l1_loss(q_taken, target, beta=1.0)
+        return loss, self._greedy(flat, act_obs)
+
+    def _greedy(self, flat: th.Tensor, obs: th.Tensor) -> th.Tensor:
+        return q_forward(self.spec, self._views(flat), obs)[0].argmax(dim=1)
 
     @th.no_grad()
     def __call__(
@@ -388,7 +393,8 @@ class FusedUpdate:
         idx: th.Tensor,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
-    ) -> th.Tensor:
+        act_obs: th.Tensor,
+    ) -> tuple[th.Tensor, th.Tensor]:
         """Do one update in place on ``flat``, ``square_avg`` and RMSprop's ``steps``.
 
         Args:
@@ -399,13 +405,16 @@ class FusedUpdate:
             idx: (B,) mini-batch rows of the storage.
             lr: 0-d learning rate.
             steps: RMSprop's per-parameter step counters.
+            act_obs: (n, obs_dim) observations to act on after the update.
 
         Returns:
-            The mini-batch's mean Huber loss (before the update).
+            The mini-batch's mean Huber loss (before the update), and the greedy actions
+            (n,) for ``act_obs`` of the updated net: the next env step's action, computed
+            here because one compiled call costs less than a separate forward pass.
         """
         if self._fn is not None:
             try:
-                return self._fn(flat, square_avg, target_flat, storage, idx, lr, steps)
+                return self._fn(flat, square_avg, target_flat, storage, idx, lr, steps, act_obs)
             except Exception as exc:  # any compiler failure: run uncompiled
                 self._compile_failed(exc)
-        return self._update(flat, square_avg, target_flat, storage, idx, lr, steps)
+        return self._update(flat, square_avg, target_flat, storage, idx, lr, steps, act_obs)

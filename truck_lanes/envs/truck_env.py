@@ -220,7 +220,9 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         rp = self.reward_params
         ego = sim.ego[0]
         rewards = {
-            "progress": (min(ego[E_DIST], d_max) - d_before) / rp.progress_scale,
+            # Python floats: SB3's DummyVecEnv deep-copies infos every step, and numpy
+            # scalars copy far slower.
+            "progress": float(min(ego[E_DIST], d_max) - d_before) / rp.progress_scale,
             "collision": rp.collision if ego[E_COLL] else 0.0,
             "off_road": rp.off_road if ego[E_OFF] else 0.0,
             "near_collision": rp.near_collision if ego[E_NEAR] else 0.0,
