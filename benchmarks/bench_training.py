@@ -99,9 +99,7 @@ def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float,
     elif kind == "double_dqn_compiled":
         # What `python -m truck_lanes.run` uses (train.compile_update=true); the compile
         # happens at the first update, inside the warm-up, before the timer starts.
-        model = DoubleDQN(
-            env=make_env(), exploration_steps=500_000, compile_update=True, **kw
-        )
+        model = DoubleDQN(env=make_env(), exploration_steps=500_000, compile_update=True, **kw)
     elif kind == "double_dqn_autograd":
         # The same algorithm with torch autograd instead of the hand-written passes.
         model = DoubleDQN(env=make_env(), exploration_steps=500_000, manual_grad=False, **kw)

@@ -4,10 +4,16 @@ Run::
 
     python benchmarks/profile_train_step.py [--reps 2000] [--out results/benchmarks/profile.json]
 
-Times, in µs per call on one thread: the mini-batch sample, the online forward over
-``cat(s, s')``, the target forward, the whole update (hand-written passes and autograd),
-the greedy action for one observation, one env step, and a whole ``learn()`` step. The
-difference between the last and the sum of the parts is SB3's rollout loop and callbacks.
+Times, in µs per call on one thread, in isolation: the mini-batch sample, the online forward
+over ``cat(s, s')``, the target forward, the whole update (hand-written passes and autograd),
+the greedy action for one observation and one env step.
+
+Then, inside ``learn()`` at ε = 0.1 (``in_learn_*``), per env step: the update (``train``),
+the greedy action, SB3's ``_store_transition``, the VecEnv step (wrappers and
+``DummyVecEnv`` included) and the rest (SB3's loop, callbacks, logger), for the
+hand-written path (``manual``) and for the compiled update the CLI uses (``compiled``, whose
+greedy action comes with the update). Parts cost more in the loop than in isolation, since
+the caches are colder.
 """
 
 from __future__ import annotations
@@ -87,12 +93,55 @@ def profile(net: str, reps: int) -> dict[str, float]:
     out["greedy_action"] = per_call_us(lambda: model.greedy_actions(one_obs), reps)
     out["env_step"] = per_call_us(env_step, reps)
     n = max(reps, 2000)
+    for name, m in (("manual", model), ("compiled", compiled_model(net))):
+        for part, us in in_situ(m, n).items():
+            out[f"in_learn_{name}_{part}"] = us
+    return out
+
+
+def compiled_model(net: str) -> DoubleDQN:
+    """A model on the CLI's default path (``compile_update=True``), past its compile."""
+    m = DoubleDQN(
+        env=gym.make("TruckHighway-v0", agent="agent2"),
+        policy_kwargs=net_policy_kwargs(net),
+        learning_starts=3000,
+        buffer_size=50_000,
+        seed=0,
+        compile_update=True,
+    )
+    m.learn(3200)
+    return m
+
+
+def in_situ(model: DoubleDQN, n: int) -> dict[str, float]:
+    """µs per env step of each part, timed inside ``learn()`` (caches as in a real run).
+
+    ε is set to its final 0.1, as for 1.5M of a run's 2M steps.
+    """
+    model.exploration_initial_eps = model.exploration_final_eps = 0.1
+    acc: dict[str, float] = {"train": 0.0, "greedy_action": 0.0, "store": 0.0, "env_step": 0.0}
+
+    def timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            result = fn(*args, **kwargs)
+            acc[name] += time.perf_counter() - t0
+            return result
+
+        return wrapper
+
+    model.train = timed("train", model.train)  # type: ignore[method-assign]
+    model.greedy_actions = timed("greedy_action", model.greedy_actions)  # type: ignore[method-assign]
+    model._store_transition = timed("store", model._store_transition)  # type: ignore[method-assign]
+    venv = model.get_env()
+    assert venv is not None
+    venv.step = timed("env_step", venv.step)  # type: ignore[method-assign]
     t0 = time.perf_counter()
     model.learn(n, reset_num_timesteps=False)
-    out["learn_step_total"] = (time.perf_counter() - t0) / n * 1e6
-    out["rollout_loop_and_callbacks"] = out["learn_step_total"] - (
-        out["update_manual"] + out["sample_batch"] + out["env_step"] + out["greedy_action"]
-    )
+    total = time.perf_counter() - t0
+    out = {k: v / n * 1e6 for k, v in acc.items()}
+    out["sb3_loop_and_callbacks"] = (total - sum(acc.values())) / n * 1e6
+    out["total"] = total / n * 1e6
     return out
 
 
