@@ -181,6 +181,8 @@ def train_run(
     if point is not None:
         model = DoubleDQN.load(point.model_path, env=env, device=cfg.device)
         model.load_replay_buffer(point.replay_buffer_path)
+        # How updates are computed is this process's choice, not the checkpoint's.
+        model.compile_update = cfg.train.compile_update
         # A new process cannot continue the killed process's episode: start a fresh one.
         model._last_obs = None
         dropped = truncate_evaluations(run_dir / EVAL_CSV, point.timesteps)
