@@ -21,6 +21,7 @@ sys.path.insert(0, str(REPO / "experiments"))
 
 import aggregate  # noqa: E402
 import collect_run  # noqa: E402
+import failure_summary  # noqa: E402
 import run_dirs  # noqa: E402
 
 ACTIONS = {
@@ -494,3 +495,67 @@ def test_results_doc_embeds_the_generated_table_and_links_every_figure(
     # Regenerating is idempotent.
     aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
     assert doc.read_text() == new
+
+
+def test_failure_summary_counts_each_pattern(tmp_path: Path) -> None:
+    base = {"model": "m.zip", "time_s": 5.0, "distance_m": 100.0, "ego_speed": 20.0}
+    rows = [
+        {
+            **base,
+            "kind": "off road",
+            "ego_lane": 1,
+            "setpoint_lane": 2,
+            "last_actions": "keep left left",
+        },
+        {
+            **base,
+            "kind": "off road",
+            "ego_lane": 1,
+            "setpoint_lane": 1,
+            "last_actions": "keep keep left",
+        },
+        {
+            **base,
+            "kind": "lane change",
+            "other_oncoming": True,
+            "ego_lane": 0,
+            "setpoint_lane": 0,
+            "last_actions": "keep right keep",
+        },
+        {
+            **base,
+            "kind": "runs into the car ahead",
+            "other_oncoming": True,
+            "ego_lane": 1,
+            "setpoint_lane": 1,
+            "last_actions": "keep keep keep",
+        },
+        {
+            **base,
+            "kind": "lane change",
+            "other_oncoming": False,
+            "ego_lane": 1,
+            "setpoint_lane": 1,
+            "last_actions": "left keep keep",
+        },
+        {
+            **base,
+            "kind": "hit from behind",
+            "other_oncoming": False,
+            "ego_lane": 0,
+            "setpoint_lane": 0,
+            "last_actions": "brake9 keep keep",
+        },
+    ]
+    pd.DataFrame(rows).to_csv(tmp_path / "failures_overtake_agent2-cnn_seed3.csv", index=False)
+    (tmp_path / "failures_highway_agent1-cnn_seed0.csv").write_text("")  # no failed episode
+    (tmp_path / "unrelated.csv").write_text("a\n1\n")
+    df = failure_summary.summarise(tmp_path)
+    assert list(df["env"]) == ["highway", "overtake"]
+    assert df.loc[0, "failed"] == 0
+    r = df.loc[1]
+    assert (r["seed"], r["failed"]) == (3, 6)
+    for p in failure_summary.PATTERNS:
+        assert r[p] == (0 if p == "rear-end" else 1), p
+    md = failure_summary.to_markdown(df, "cmd")
+    assert "| agent2-cnn | 3 | 6 |" in md and "**agent2-cnn, all 1 seeds**" in md
