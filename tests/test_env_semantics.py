@@ -9,6 +9,7 @@ import pytest
 import truck_lanes  # noqa: F401
 from truck_lanes.envs import TruckEnv
 from truck_lanes.sim import SimParams
+from truck_lanes.sim.layout import E_LANE, V_LANE, V_V, V_X
 from truck_lanes.sim.scenario import unavoidable
 
 from .scenes import scene
@@ -156,8 +157,8 @@ def test_highway_start_state_follows_the_paper() -> None:
     for seed in range(50):
         env.reset(seed=seed)
         veh = env.sim.veh[0]
-        assert veh[0, 2] == 25.0 and env.sim.ego[0, 13] == 1  # 25 m/s, middle lane
-        x, lane, v = veh[1:, 0], veh[1:, 4], veh[1:, 2]
+        assert veh[0, V_V] == 25.0 and env.sim.ego[0, E_LANE] == 1  # 25 m/s, middle lane
+        x, lane, v = veh[1:, V_X], veh[1:, V_LANE], veh[1:, V_V]
         assert np.all(np.abs(x) <= 100.0)
         assert np.all((v[x > 0] >= 16.7) & (v[x > 0] <= 23.6))
         assert np.all((v[x < 0] >= 26.4) & (v[x < 0] <= 33.3))
