@@ -1,4 +1,6 @@
 import copy
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -128,6 +130,10 @@ def test_fused_update_equals_manual_update(net, max_grad_norm):
     )
 
 
+@pytest.mark.skipif(
+    not (shutil.which(os.environ.get("CXX", "g++")) or shutil.which("c++")),
+    reason="torch.compile needs a C++ compiler (without one, the fallback test applies)",
+)
 def test_compiled_update_equals_manual_update_and_survives_save_load(tmp_path):
     m = trained("cnn")
     c = _fused_copy(m, compile=True)
