@@ -559,3 +559,32 @@ def test_failure_summary_counts_each_pattern(tmp_path: Path) -> None:
         assert r[p] == (0 if p == "rear-end" else 1), p
     md = failure_summary.to_markdown(df, "cmd")
     assert "| agent2-cnn | 3 | 6 |" in md and "**agent2-cnn, all 1 seeds**" in md
+
+
+def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_path: Path) -> None:
+    data = aggregate.load_evaluations([runs_root])
+    late = aggregate.late_training(data, k=2)
+    # agent1-cnn: seed0's last two are (1.0, 1.0), seed1's (1.0, 0.9).
+    a1 = cell(late, "highway", "agent1", "cnn")
+    assert a1["n_seeds"] == 2
+    assert a1["late_collision_free_mean"] == pytest.approx((1.0 + 0.95) / 2)
+    assert a1["late_collision_free_worst"] == pytest.approx(0.9)
+    assert a1["seeds_collision_free_throughout"] == 1
+    assert a1["final_collision_free_mean"] == pytest.approx((1.0 + 0.9) / 2)
+    assert a1["late_performance_index_mean"] == pytest.approx(((0.95 + 1.02) / 2 + 0.95) / 2)
+    a2 = cell(late, "highway", "agent2", "cnn")
+    assert a2["late_collision_free_worst"] == pytest.approx(0.5)
+    assert a2["seeds_collision_free_throughout"] == 0
+    # With k = 3 only agent1-cnn seed 0 has enough evaluations.
+    late3 = aggregate.late_training(data, k=3)
+    assert list(late3["n_seeds"]) == [1]
+    md = aggregate.late_training_markdown(late, k=2)
+    assert "| Highway | Agent1-CNN | 2 | 95.0 ± 7.1 % | 97.5 ± 3.5 % | 90.0 % | 1 of 2 |" in md
+    assert "No run has 9 evaluations yet." in aggregate.late_training_markdown(
+        aggregate.late_training(data, k=9), k=9
+    )
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"a\n{aggregate.LATE_BEGIN}\nold\n{aggregate.LATE_END}\nb\n")
+    aggregate.embed_table(doc, md, aggregate.LATE_BEGIN, aggregate.LATE_END)
+    text = doc.read_text()
+    assert "old" not in text and "| Highway | Agent1-CNN | 2 |" in text and text.endswith("b\n")
