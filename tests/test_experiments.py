@@ -489,9 +489,15 @@ def test_results_doc_embeds_the_generated_table_and_links_every_figure(
     table = generated.split("\n\n", 1)[1].strip()
     new = doc.read_text()
     assert table in new
-    # Only the block between the markers changed.
+    # Only the blocks between the markers changed.
     assert new.split(aggregate.TABLE_BEGIN)[0] == text.split(aggregate.TABLE_BEGIN)[0]
-    assert new.split(aggregate.TABLE_END)[1] == text.split(aggregate.TABLE_END)[1]
+
+    def between_blocks(t: str) -> str:
+        return t.split(aggregate.TABLE_END)[1].split(aggregate.LATE_BEGIN)[0]
+
+    assert between_blocks(new) == between_blocks(text)
+    assert new.split(aggregate.LATE_END)[1] == text.split(aggregate.LATE_END)[1]
+    assert "No run has 5 evaluations yet." in new  # the synthetic runs are short
     # Regenerating is idempotent.
     aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
     assert doc.read_text() == new
