@@ -13,6 +13,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+import truck_lanes
 from truck_lanes.agents import callbacks as cb_mod
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.training import train_run
@@ -119,6 +120,8 @@ def test_smoke_run_end_to_end(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     out = res.stdout + res.stderr
     assert "done: 2,500 steps" in out and "steps/s" in out
+    assert f"truck_lanes {truck_lanes.__version__}" in out  # the code version
+    assert "torch.compile of the DQN update failed" not in out
     assert steps_of(tmp_path / "evaluations.csv") == [1000, 2000]
     header = rows(tmp_path / "evaluations.csv")[0].keys()
     for col in (

@@ -142,6 +142,47 @@ class TrainSummary:
         return s + f"; run dir {self.run_dir}"
 
 
+def code_version() -> str:
+    """``truck_lanes <version>``, plus the git commit when the package runs from a checkout.
+
+    Written into each run's log, so that a result can be traced to the code that made it.
+    """
+    import subprocess
+
+    import truck_lanes
+
+    text = f"truck_lanes {truck_lanes.__version__}"
+    try:
+        # Only a checkout that tracks this very file (not a repository that merely holds
+        # an installed copy somewhere below it).
+        subprocess.run(
+            ["git", "ls-files", "--error-unmatch", "__init__.py"],
+            cwd=Path(truck_lanes.__file__).parent,
+            capture_output=True,
+            timeout=5,
+            check=True,
+        )
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(truck_lanes.__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=Path(truck_lanes.__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return text  # an installed package, or no git
+    return f"{text}, git {sha}" + (" (with uncommitted changes)" if dirty else "")
+
+
 def _has_run(run_dir: Path) -> bool:
     return (run_dir / EVAL_CSV).exists() or any(run_dir.glob("model_*.zip"))
 
@@ -224,7 +265,7 @@ def train_run(
     remaining = total - start
     out(
         f"training {cfg.agent.name}-{cfg.net.name} on {cfg.env.name}, seed {cfg.seed}: "
-        f"{remaining:,} of {total:,} steps to go; run dir {run_dir}"
+        f"{remaining:,} of {total:,} steps to go; run dir {run_dir}; {code_version()}"
     )
     if remaining > 0:
         model.learn(
