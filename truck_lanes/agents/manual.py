@@ -283,8 +283,9 @@ class FusedUpdate:
     ``cat(s, s')`` and the target forward over s', forms the Double DQN target and the
     gradient of the mean Huber loss (δ = 1), back-propagates by hand, optionally clips the
     gradient norm, and applies RMSprop in place on the flat parameters and averages. The same
-    mathematics as :meth:`~truck_lanes.agents.dqn.DoubleDQN._manual_update`; compiled, the
-    ~60 small tensor ops become a handful of fused kernels.
+    mathematics as :meth:`~truck_lanes.agents.dqn.DoubleDQN._manual_update`. Compiled, the
+    update's 80 or so small tensor ops run as a few fused C++ kernels around the matrix
+    multiplications, which removes most of torch's per-op overhead (SPEC §9).
 
     Args:
         spec: the network's shape facts.
