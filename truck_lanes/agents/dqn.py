@@ -19,8 +19,9 @@ what the paper needs, at SB3's hooks:
 The per-step work is trimmed without changing the algorithm: the training step samples
 plain tensors, does one online forward over ``cat(s, s')`` (for a small, overhead-bound net)
 and one target forward, and uses RMSprop's ``foreach`` kernels; action selection calls the
-Q-network directly instead of SB3's ``predict``. Save and load go through SB3
-(``DoubleDQN.load(path)``).
+Q-network directly instead of SB3's ``predict``. With ``compile_update=True`` (the default
+of ``python -m truck_lanes.run``) each update is one ``torch.compile``-d call that also returns
+the greedy action for the next step. Save and load go through SB3 (``DoubleDQN.load(path)``).
 """
 
 from __future__ import annotations

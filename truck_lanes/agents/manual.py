@@ -7,6 +7,10 @@ the same gradients with a fixed, short list of tensor ops, and :func:`rmsprop_st
 torch's RMSprop update with four ``_foreach`` calls on the optimizer's own state. Both are the
 same mathematics as autograd plus ``torch.optim.RMSprop``; tests compare them to those.
 
+:class:`FusedUpdate` goes one step further: the whole update (batch gather, both forwards,
+target, backward, RMSprop), written with the same pure functions (:func:`q_forward`,
+:func:`q_backward`), as one function that ``torch.compile`` turns into a few C++ kernels.
+
 Supported: a :class:`~stable_baselines3.dqn.policies.QNetwork` whose features extractor is a
 :class:`~truck_lanes.agents.networks.VehicleConvExtractor` or SB3's ``FlattenExtractor``, and
 whose head is ``Linear (ReLU Linear)*``. Anything else raises :class:`UnsupportedNet`, and
