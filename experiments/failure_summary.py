@@ -12,6 +12,9 @@ writes and counts, per model, its failures by pattern:
 - **lane change**: a collision with a same-direction car during a lane change;
 - **rear-end** (runs into the car ahead) and **hit from behind**.
 
+For the "oncoming, returning" crashes it adds their timing: the closing speed, and how long
+an oncoming car at that speed takes from the observation's 200 m horizon to the truck.
+
 Usage::
 
     python experiments/failure_summary.py [results/analysis] [--out results/analysis/summary.md]
@@ -24,6 +27,8 @@ import re
 from pathlib import Path
 
 import pandas as pd
+
+from truck_lanes.sim import SimParams
 
 PATTERNS = (
     "off road, repeated press",
@@ -81,6 +86,74 @@ def summarise(folder: Path) -> pd.DataFrame:
     return pd.DataFrame(rows).sort_values(["env", "variant", "seed"]).reset_index(drop=True)
 
 
+def load_failures(folder: Path) -> pd.DataFrame:
+    """Every failed episode of every analysed model, with its env, variant, seed and pattern."""
+    parts = []
+    for path in sorted(folder.glob("failures_*.csv")):
+        m = _NAME.fullmatch(path.name)
+        if m is None or not path.read_text().strip():
+            continue
+        d = pd.read_csv(path)
+        d["env"], d["variant"], d["seed"] = m["env"], m["variant"], int(m["seed"])
+        d["pattern"] = d.apply(pattern, axis=1)
+        parts.append(d)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+
+def returning_crashes(failures: pd.DataFrame, horizon_m: float) -> dict[str, float] | None:
+    """Timing of the "oncoming, returning" crashes.
+
+    Args:
+        failures: :func:`load_failures`.
+        horizon_m: Δs_max of the observation [m]: an oncoming car farther away is shown at
+            the clipped distance 1.
+
+    Returns:
+        None without such crashes; else their number, the median and range of the closing
+        speed (ego speed + oncoming speed at the crash) [m/s], the median and range of the
+        time an oncoming car at that closing speed takes from the horizon to the truck [s],
+        the number whose second-to-last decision was "right" (the return started 1–2 s
+        before the crash) and the number with the front axle back in the own lane.
+    """
+    if failures.empty:
+        return None
+    r = failures[failures["pattern"] == "oncoming, returning"]
+    if r.empty:
+        return None
+    closing = r["ego_speed"] + r["other_speed"]
+    warning = horizon_m / closing
+    actions = r["last_actions"].astype(str).str.split()
+    return {
+        "n": len(r),
+        "closing_median": float(closing.median()),
+        "closing_min": float(closing.min()),
+        "closing_max": float(closing.max()),
+        "warning_median": float(warning.median()),
+        "warning_min": float(warning.min()),
+        "warning_max": float(warning.max()),
+        "right_second_to_last": int((actions.str[-2] == "right").sum()),
+        "front_axle_in_own_lane": int((r["ego_lane"] == _OWN_LANE).sum()),
+    }
+
+
+def returning_markdown(stats: dict[str, float] | None, horizon_m: float) -> str:
+    """A paragraph on :func:`returning_crashes` ("" without such crashes)."""
+    if stats is None:
+        return ""
+    return (
+        "\n## Timing of the crashes while returning (overtaking)\n\n"
+        f"{stats['n']:.0f} crashes with an oncoming car while returning to the own lane. "
+        f"Closing speed at the crash: median {stats['closing_median']:.1f} m/s "
+        f"(range {stats['closing_min']:.1f}–{stats['closing_max']:.1f}). At that speed an "
+        f"oncoming car needs {stats['warning_median']:.1f} s (median; range "
+        f"{stats['warning_min']:.1f}–{stats['warning_max']:.1f}) from the observation's horizon "
+        f"(Δs_max = {horizon_m:.0f} m; farther cars are clipped to it) to the truck. In "
+        f"{stats['right_second_to_last']:.0f} of them the second-to-last decision was "
+        '"right": the return began 1–2 s before the crash. The front axle was back in the '
+        f"own lane in {stats['front_axle_in_own_lane']:.0f}.\n"
+    )
+
+
 def to_markdown(df: pd.DataFrame, command: str) -> str:
     """The table per env, with a total row per variant, of 1,000 episodes per model."""
     lines = [
@@ -120,7 +193,10 @@ def main() -> None:
         + str(args.folder)
         + (f" --out {args.out}" if args.out else "")
     )
-    text = to_markdown(df, command)
+    horizon = SimParams().obs_distance
+    text = to_markdown(df, command) + returning_markdown(
+        returning_crashes(load_failures(args.folder), horizon), horizon
+    )
     if args.out:
         args.out.write_text(text)
         df.to_csv(args.out.with_suffix(".csv"), index=False)

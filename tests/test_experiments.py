@@ -594,3 +594,27 @@ def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_pa
     aggregate.embed_table(doc, md, aggregate.LATE_BEGIN, aggregate.LATE_END)
     text = doc.read_text()
     assert "old" not in text and "| Highway | Agent1-CNN | 2 |" in text and text.endswith("b\n")
+
+
+def test_returning_crash_timing(tmp_path: Path) -> None:
+    rows = [
+        {
+            "model": "m.zip",
+            "kind": "lane change",
+            "ego_speed": 25.0,
+            "other_speed": other,
+            "other_oncoming": True,
+            "ego_lane": 0,
+            "setpoint_lane": 0,
+            "last_actions": actions,
+        }
+        for other, actions in ((15.0, "keep right keep"), (25.0, "right keep keep"))
+    ]
+    pd.DataFrame(rows).to_csv(tmp_path / "failures_overtake_agent1-cnn_seed0.csv", index=False)
+    stats = failure_summary.returning_crashes(failure_summary.load_failures(tmp_path), 200.0)
+    assert stats is not None
+    assert stats["n"] == 2 and stats["right_second_to_last"] == 1
+    assert stats["closing_median"] == pytest.approx(45.0)
+    assert (stats["warning_min"], stats["warning_max"]) == pytest.approx((4.0, 5.0))
+    assert "2 crashes with an oncoming car" in failure_summary.returning_markdown(stats, 200.0)
+    assert failure_summary.returning_crashes(pd.DataFrame(), 200.0) is None
