@@ -213,6 +213,8 @@ def main() -> None:
                 stock_projected_2m_min=stock_total / 60,
                 speedup_train=ours / stock,
                 speedup_end_to_end=stock_total / total,
+                speedup_train_compiled=comp / stock,
+                speedup_end_to_end_compiled=stock_total / total_c,
             )
             if net == "cnn":
                 # Control: stock SB3 on our shared-linear form of the same CNN.
@@ -225,11 +227,12 @@ def main() -> None:
                 f"[{net}] stock SB3 DQN ({'Conv1d' if impl == 'conv1d' else 'MLP'}): "
                 f"{stock:,.0f} train steps/s; projected 2M-step run {stock_total / 60:.1f} min"
                 f"\n[{net}] speed-up: {ours / stock:.2f}x (training),"
-                f" {stock_total / total:.2f}x (end to end)"
+                f" {stock_total / total:.2f}x (end to end); compiled update:"
+                f" {comp / stock:.2f}x, {stock_total / total_c:.2f}x"
             )
         if net == "fcnn":
             peak = sgemm_gflops()
-            achieved = fcnn_flops_per_step() * ours / 1e9
+            achieved = fcnn_flops_per_step() * max(ours, comp) / 1e9  # the faster path
             rec.update(
                 gflops_achieved=achieved, sgemm_gflops=peak, fraction_of_sgemm=achieved / peak
             )
