@@ -231,7 +231,8 @@ def late_training(data: pd.DataFrame, k: int = LATE_K) -> pd.DataFrame:
     Per seed: the final collision-free fraction, the mean and the minimum of the last ``k``
     evaluations' collision-free fractions, and the mean p̃ over them. Per variant: the mean
     (± sample std) of those per-seed values, the worst single evaluation among them, and how
-    many seeds were collision-free in all of their last ``k`` evaluations.
+    many seeds were collision-free in all of their last ``k`` evaluations, and the largest
+    spread (max − min) of those evaluations within one seed.
 
     Args:
         data: The long DataFrame of :func:`load_evaluations`.
@@ -252,6 +253,7 @@ def late_training(data: pd.DataFrame, k: int = LATE_K) -> pd.DataFrame:
                 "final": float(last["collision_free"].iloc[-1]),
                 "mean": float(last["collision_free"].mean()),
                 "min": float(last["collision_free"].min()),
+                "spread": float(last["collision_free"].max() - last["collision_free"].min()),
                 "pi_mean": float(last["performance_index"].mean()),
                 "from_step": int(last["timesteps"].iloc[0]),
                 "to_step": int(last["timesteps"].iloc[-1]),
@@ -281,6 +283,7 @@ def late_training(data: pd.DataFrame, k: int = LATE_K) -> pd.DataFrame:
                 "late_performance_index_mean": pi_mean,
                 "late_performance_index_std": pi_std,
                 "seeds_collision_free_throughout": int((cell["min"] >= 1.0).sum()),
+                "late_collision_free_spread_max": float(cell["spread"].max()),
             }
         )
     return pd.DataFrame(rows)
@@ -299,6 +302,7 @@ def late_training_markdown(late: pd.DataFrame, k: int = LATE_K) -> str:
         f"worst of the last {k}",
         f"seeds collision-free in all last {k}",
         f"p̃, mean of the last {k}",
+        "largest spread within a seed",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in late.itertuples(index=False):
@@ -320,6 +324,7 @@ def late_training_markdown(late: pd.DataFrame, k: int = LATE_K) -> str:
                     _fmt_mean_std(
                         r.late_performance_index_mean, r.late_performance_index_std, 1, 3
                     ),
+                    f"{r.late_collision_free_spread_max * 100:.1f} points",
                 ]
             )
             + " |"

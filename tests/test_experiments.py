@@ -576,6 +576,7 @@ def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_pa
     assert a1["late_collision_free_mean"] == pytest.approx((1.0 + 0.95) / 2)
     assert a1["late_collision_free_worst"] == pytest.approx(0.9)
     assert a1["seeds_collision_free_throughout"] == 1
+    assert a1["late_collision_free_spread_max"] == pytest.approx(0.1)
     assert a1["final_collision_free_mean"] == pytest.approx((1.0 + 0.9) / 2)
     assert a1["late_performance_index_mean"] == pytest.approx(((0.95 + 1.02) / 2 + 0.95) / 2)
     a2 = cell(late, "highway", "agent2", "cnn")
