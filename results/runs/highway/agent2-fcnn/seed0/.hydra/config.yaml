@@ -30,6 +30,7 @@ train:
   exploration_steps: 500000
   max_grad_norm: null
   drop_last_transition: true
+  compile_update: true
 eval:
   freq: 50000
   n_episodes: 1000
@@ -37,7 +38,7 @@ eval:
   harness: truck_lanes.envs.evaluation:evaluate
   save_replay_buffer: true
 seed: 0
-resume: false
+resume: true
 experiment_name: default
 device: cpu
 torch_threads: 1

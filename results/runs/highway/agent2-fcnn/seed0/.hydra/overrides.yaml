@@ -2,3 +2,4 @@
 - agent=agent2
 - net=fcnn
 - seed=0
+- resume=true
