@@ -42,7 +42,7 @@ from truck_lanes.sim.layout import (
 )
 
 
-def analyse(model: Path, env: str, n: int) -> tuple[pd.DataFrame, dict[str, float]]:
+def analyse(model: Path, env: str, n: int) -> tuple[pd.DataFrame, dict[str, int]]:
     policy = load_policy(model)
     params = make_sim_params(env)
     names = ACTION_NAMES[policy.agent]
