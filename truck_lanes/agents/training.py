@@ -152,32 +152,19 @@ def code_version() -> str:
     import truck_lanes
 
     text = f"truck_lanes {truck_lanes.__version__}"
+    here = Path(truck_lanes.__file__).parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=here, capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+
     try:
         # Only a checkout that tracks this very file (not a repository that merely holds
         # an installed copy somewhere below it).
-        subprocess.run(
-            ["git", "ls-files", "--error-unmatch", "__init__.py"],
-            cwd=Path(truck_lanes.__file__).parent,
-            capture_output=True,
-            timeout=5,
-            check=True,
-        )
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(truck_lanes.__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=Path(truck_lanes.__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
+        git("ls-files", "--error-unmatch", "__init__.py")
+        sha = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return text  # an installed package, or no git
     return f"{text}, git {sha}" + (" (with uncommitted changes)" if dirty else "")
