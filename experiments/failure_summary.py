@@ -193,7 +193,7 @@ def main() -> None:
         + str(args.folder)
         + (f" --out {args.out}" if args.out else "")
     )
-    horizon = SimParams().obs_distance
+    horizon = SimParams().obs_range
     text = to_markdown(df, command) + returning_markdown(
         returning_crashes(load_failures(args.folder), horizon), horizon
     )

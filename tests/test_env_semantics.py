@@ -119,9 +119,10 @@ def test_overtaking_observation_counts_the_oncoming_lane_and_signs_speeds() -> N
     env.sim.load(0, sc)
     obs = env.sim.observe(np.zeros(1, dtype=np.int64))[0]
     assert obs[1] == 1.0 and obs[2] == 0.0  # the oncoming lane counts as a lane to the left
-    assert obs[3:6] == pytest.approx([60 / 200, (20 - 25) / 33.3, 0.0], abs=1e-6)
-    assert obs[6:9] == pytest.approx([1.0, (-20 - 25) / 33.3, 0.5], abs=1e-6)
-    assert obs[9:12] == pytest.approx([1.0, (-18 - 25) / 33.3, 0.5], abs=1e-6)
+    # Δs_max is 1,000 m when overtaking (envs 0.2): both oncoming cars are in sight.
+    assert obs[3:6] == pytest.approx([60 / 1000, (20 - 25) / 33.3, 0.0], abs=1e-6)
+    assert obs[6:9] == pytest.approx([400 / 1000, (-20 - 25) / 33.3, 0.5], abs=1e-6)
+    assert obs[9:12] == pytest.approx([500 / 1000, (-18 - 25) / 33.3, 0.5], abs=1e-6)
     assert obs[12:] == pytest.approx([-1.0, 0.0, 0.0] * 5)
 
 

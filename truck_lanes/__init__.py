@@ -7,7 +7,7 @@ above the simulator.
 
 from gymnasium.envs.registration import register, registry
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
 """Gymnasium id per scenario."""

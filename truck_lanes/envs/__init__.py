@@ -1,7 +1,7 @@
 """Gymnasium environments of truck_lanes (registered on ``import truck_lanes``)."""
 
 from truck_lanes import ENV_IDS
-from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, episode_end
+from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide, episode_end
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
     RewardParams,
@@ -21,6 +21,7 @@ __all__ = [
     "TruckHighwayEnv",
     "TruckOvertakeEnv",
     "action_table",
+    "decide",
     "episode_end",
     "make_sim_params",
 ]

@@ -46,6 +46,28 @@ def action_table(agent: str) -> ActionTable:
     raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
 
 
+def decide(
+    sim: BatchedSim,
+    rows: np.ndarray,
+    lateral: np.ndarray,
+    accel: np.ndarray,
+    use_idm: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One decision for ``rows``: apply the commands, simulate the interval, check the end.
+
+    The one decision step of the env and of the evaluation harness, so that an episode is the
+    same in both. A row whose press left the road is advanced too: ``advance`` moves nothing
+    once an episode is done, but it clears the row's near-collision flag, so a near collision
+    of the previous decision is not charged again.
+
+    Returns:
+        ``(terminated, truncated)`` per row, as :func:`episode_end`.
+    """
+    sim.command(rows, lateral, accel, use_idm)
+    sim.advance(rows)
+    return episode_end(sim, rows)
+
+
 def episode_end(sim: BatchedSim, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(terminated, truncated)`` per row, after a decision.
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from truck_lanes.envs.actions import ACTION_NAMES, action_table, episode_end
+from truck_lanes.envs.actions import ACTION_NAMES, action_table, decide
 from truck_lanes.envs.policies import Policy, reference_for
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.core import BatchedSim
@@ -151,9 +151,9 @@ def run_episodes(
             on_decision(sim, active, actions)
         counts += np.bincount(actions, minlength=n_actions)
         steps += active.size
-        sim.command(active, table.lateral[actions], table.accel[actions], table.use_idm[actions])
-        sim.advance(active)
-        terminated, truncated = episode_end(sim, active)
+        terminated, truncated = decide(
+            sim, active, table.lateral[actions], table.accel[actions], table.use_idm[actions]
+        )
         active = active[~(terminated | truncated)]
         if progress and sys.stderr.isatty():
             print(

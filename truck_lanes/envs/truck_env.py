@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, episode_end
+from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide
 from truck_lanes.sim.core import OBS_SIZE, BatchedSim
 from truck_lanes.sim.layout import E_COLL, E_DIST, E_LANE, E_NEAR, E_OFF, E_SET, E_TIME, V_V
 from truck_lanes.sim.params import SimParams, highway_scenario, overtake_scenario
@@ -89,13 +89,17 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     | index | meaning | range |
     |---|---|---|
     | 0 | ego speed / 25 m/s | [0, 1] |
-    | 1 | a lane exists left of the ego's lane (front axle) | {0, 1} |
-    | 2 | a lane exists right of the ego's lane | {0, 1} |
-    | 3+3i | Δs_i / 200 m, centre to centre, ahead positive | [−1, 1] |
+    | 1 | a lane exists left of the ego's setpoint lane | {0, 1} |
+    | 2 | a lane exists right of the ego's setpoint lane | {0, 1} |
+    | 3+3i | Δs_i / Δs_max, centre to centre, ahead positive | [−1, 1] |
     | 4+3i | Δv_i / 33.3 m/s, with the sign of travel (oncoming negative) | [−2, 2] |
-    | 5+3i | lane offset: −1, −0.5, 0, 0.5, 1 (left positive) | [−1, 1] |
+    | 5+3i | lane offset from the front-axle lane: −1, −0.5, 0, 0.5, 1 (left positive) | [−1, 1] |
 
     for vehicles i = 0..7 sorted by |Δs|, nearest first; absent slots are (−1, 0, 0).
+    The setpoint lane is the lane the lateral controller steers to, the one that the next
+    press acts on. Δs_max is 200 m on the highway and 1,000 m when overtaking
+    (``sim.obs_distance``); in the overtaking case the oncoming lane counts as a lane to
+    the left. docs/environments.md, "Observation", gives the reasons.
 
     ## Rewards
     Per decision, the sum of ``info["rewards"]``: ``progress`` Δd/25 m (the distance clipped
@@ -123,7 +127,18 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     - ``reward``: a :class:`RewardParams` or a dict of its fields.
 
     ## Version History
-    - v0: initial release.
+    The ids stay ``-v0``; the package version tells the env versions apart, and
+    ``sim={"obs_lane_flags": "front_axle", "obs_distance": 200}`` gives the 0.1
+    observation bit for bit.
+
+    - 0.2 (truck_lanes 0.2.0): s2/s3 from the setpoint lane, not the front-axle lane: in a
+      double change or a reversal, 0.1 still showed a lane that the setpoint had already
+      taken, and one more press left the road. Δs_max = 1,000 m when overtaking, not 200 m:
+      oncoming cars closing at 42-49 m/s came into view 4-5 s before they met the truck,
+      while a pass takes about 13 s. An off-road press is simulated through the same
+      decision step as the evaluation harness, so it no longer repeats the previous
+      decision's near-collision penalty.
+    - 0.1 (truck_lanes 0.1.0): initial release.
     """
 
     # One frame per 1 s decision: 2 fps plays the human window at twice real time.
@@ -212,10 +227,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         d_max = self.params.scenario.d_max
         d_before = min(sim.ego[0, E_DIST], d_max)
         lateral, accel, use_idm = self._commands[a]
-        sim.command(rows, lateral, accel, use_idm)
-        if sim.ego[0, E_OFF] == 0.0:
-            sim.advance(rows)
-        terminated_a, truncated_a = episode_end(sim, rows)
+        terminated_a, truncated_a = decide(sim, rows, lateral, accel, use_idm)
         terminated, truncated = bool(terminated_a[0]), bool(truncated_a[0])
         rp = self.reward_params
         ego = sim.ego[0]

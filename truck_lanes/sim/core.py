@@ -58,6 +58,7 @@ from truck_lanes.sim.layout import (
     P_NSUB,
     P_OBS_DS,
     P_OBS_DV,
+    P_OBS_SETPOINT,
     P_RAMP,
     P_VMAX,
     V_ACC,
@@ -325,10 +326,13 @@ def observe(
         centre = 0.5 * (rear + front)
         _, yf = front_axle(veh, b, p)
         lane = lane_of(yf, p)
+        # s2/s3 from the setpoint lane, which the next press acts on; the vehicles' lane
+        # offsets stay relative to the front-axle lane (docs/environments.md, "Observation").
+        flag_lane = int(ego[b, E_SET]) if p[P_OBS_SETPOINT] != 0.0 else lane
         v_e = veh[b, 0, V_V]
         out[r, 0] = v_e / p[P_VMAX]
-        out[r, 1] = 1.0 if lane + 1 < n_lanes else 0.0
-        out[r, 2] = 1.0 if lane > 0 else 0.0
+        out[r, 1] = 1.0 if flag_lane + 1 < n_lanes else 0.0
+        out[r, 2] = 1.0 if flag_lane > 0 else 0.0
         m = 0
         for j in range(1, n):
             if veh[b, j, V_ACTIVE] != 0.0:

@@ -89,8 +89,9 @@ E_COLS = 16
     P_OBS_DS,
     P_OBS_DV,
     P_DMAX,
-) = range(41)
-P_COLS = 41
+    P_OBS_SETPOINT,
+) = range(42)
+P_COLS = 42
 
 
 def pack_params(params: SimParams) -> np.ndarray:
@@ -113,7 +114,8 @@ def pack_params(params: SimParams) -> np.ndarray:
     p[P_RAMP] = params.traffic.ramp_length
     m = params.mobil
     p[P_POLITE], p[P_ATH], p[P_BSAFE] = m.politeness, m.a_th, m.b_safe
-    p[P_OBS_DS], p[P_OBS_DV], p[P_DMAX] = params.obs_distance, params.obs_speed, s.d_max
+    p[P_OBS_DS], p[P_OBS_DV], p[P_DMAX] = params.obs_range, params.obs_speed, s.d_max
+    p[P_OBS_SETPOINT] = 1.0 if params.obs_lane_flags == "setpoint" else 0.0
     return p
 
 

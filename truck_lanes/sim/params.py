@@ -265,6 +265,14 @@ def overtake_scenario(**overrides: Any) -> ScenarioParams:
     return _replace(base, overrides, "scenario")
 
 
+OBS_DISTANCE = {"highway": 200.0, "overtake": 1000.0}
+"""Default Δs_max per scenario kind [m] (envs 0.2). A pass of a slow car takes about 13 s
+while the oncoming cars close at 42-49 m/s, so overtaking needs about 600 m of sight."""
+
+OBS_LANE_FLAGS = ("setpoint", "front_axle")
+"""Allowed ``SimParams.obs_lane_flags``: envs 0.2 default first, then the 0.1 behaviour."""
+
+
 @dataclass(frozen=True)
 class SimParams:
     """Everything the simulator needs, one frozen tree."""
@@ -282,13 +290,31 @@ class SimParams:
     """Agent decision interval Δt [s] (paper)."""
     near_distance: float = 4.8
     """Near-collision threshold: bumper-to-bumper gap to a laterally overlapping vehicle [m]."""
-    obs_distance: float = 200.0
-    """Δs_max of the observation [m]."""
+    obs_distance: float | None = None
+    """Δs_max of the observation [m]; None = the scenario's default, :data:`OBS_DISTANCE`
+    (200 m on the highway, 1,000 m when overtaking, since envs 0.2; 0.1 used 200 m for both).
+    See docs/environments.md, "Observation"."""
     obs_speed: float = 33.3
     """v_max normalising Δv in the observation [m/s]."""
+    obs_lane_flags: str = "setpoint"
+    """The lane whose neighbours s2/s3 report: ``"setpoint"`` (the lane the controller steers
+    to, which the next press acts on; envs 0.2) or ``"front_axle"`` (the lane that holds the
+    front-axle centre; envs 0.1). See docs/environments.md, "Observation"."""
 
     def __post_init__(self) -> None:
         _check(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
+        _check(
+            self.obs_distance is None or self.obs_distance > 0,
+            "sim.obs_distance",
+            "> 0 or None (the scenario's default)",
+            self.obs_distance,
+        )
+        _check(
+            self.obs_lane_flags in OBS_LANE_FLAGS,
+            "sim.obs_lane_flags",
+            " | ".join(repr(f) for f in OBS_LANE_FLAGS),
+            self.obs_lane_flags,
+        )
         n = self.decision_interval / self.dt
         _check(
             abs(n - round(n)) < 1e-9,
@@ -296,6 +322,13 @@ class SimParams:
             "a multiple of dt",
             self.decision_interval,
         )
+
+    @property
+    def obs_range(self) -> float:
+        """Δs_max in use: ``obs_distance``, or the scenario's default when that is None [m]."""
+        if self.obs_distance is not None:
+            return self.obs_distance
+        return OBS_DISTANCE[self.scenario.kind]
 
     @property
     def substeps(self) -> int:
