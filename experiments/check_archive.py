@@ -61,7 +61,8 @@ def main() -> None:
         rows.append(row)
         print(
             f"{'ok  ' if row['same'] else 'DIFF'} {row['run']}: collision-free "
-            f"{row['evaluated collision-free']:.3f} (committed {row['committed collision-free']:.3f}),"
+            f"{row['evaluated collision-free']:.3f}"
+            f" (committed {row['committed collision-free']:.3f}),"
             f" p̃ {row['evaluated p̃']:.4f} (committed {row['committed p̃']:.4f})"
         )
     bad = [r for r in rows if not r["same"]]
