@@ -14,6 +14,14 @@ defaults:
 hydra:
   job:
     chdir: false
+  # truck_lanes.run writes .hydra/ itself once the run directory is accepted, so that a
+  # refused resume leaves the folder byte for byte as it was (docs/runs.md).
+  output_subdir: null
+  job_logging:
+    handlers:
+      file:
+        # run.log is opened at the first line logged, not before the checks.
+        delay: true
   run:
     dir: outputs/${env.name}/${agent.name}-${net.name}/seed${seed}
   sweep:

@@ -9,6 +9,8 @@ run directories, e.g. a whole sweep ``multirun/paper_highway``. ``DEST`` is the 
 root, normally ``results/runs``. Per run it copies
 
 - ``evaluations.csv``,
+- ``run.json`` (docs/runs.md); a run without one (made before truck_lanes 0.3) gets one
+  synthesized from its ``.hydra/`` files and ``run.log``, marked ``"synthesized": true``,
 - ``run.log`` (the progress lines and the closing summary with the run's wall time),
 - ``.hydra/config.yaml`` and ``.hydra/overrides.yaml``,
 - for CNN agents, the final model: ``final_model.zip``, else the ``model_<steps>.zip`` with the
@@ -22,6 +24,7 @@ and every other file stay behind.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shlex
 import shutil
@@ -31,7 +34,14 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from run_dirs import EVALUATIONS_CSV, RunInfo, find_run_dirs, read_run_info
+from run_dirs import (
+    EVALUATIONS_CSV,
+    RUN_JSON,
+    RunInfo,
+    check_roots,
+    find_run_dirs,
+    read_run_info,
+)
 
 RUN_MODULE = "truck_lanes.run"
 """The training entry point (``python -m truck_lanes.run``)."""
@@ -141,6 +151,10 @@ def collect_run(run_dir: Path, dest_root: Path, *, force: bool = False) -> Path:
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
     shutil.copy2(run_dir / EVALUATIONS_CSV, dest / EVALUATIONS_CSV)
+    if (run_dir / RUN_JSON).is_file() and not info.synthesized:
+        shutil.copy2(run_dir / RUN_JSON, dest / RUN_JSON)
+    else:
+        (dest / RUN_JSON).write_text(json.dumps(info.record, indent=1) + "\n", encoding="utf-8")
     if (run_dir / "run.log").is_file():
         shutil.copy2(run_dir / "run.log", dest / "run.log")
     for name in _COPIED_HYDRA_FILES:
@@ -170,6 +184,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("dest", type=Path, help="collection root, normally results/runs")
     parser.add_argument("--force", action="store_true", help="replace existing copies")
     args = parser.parse_args(argv)
+    try:
+        check_roots(args.src)
+    except OSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     run_dirs = find_run_dirs(args.src)
     if not run_dirs:
         where = ", ".join(str(s) for s in args.src)

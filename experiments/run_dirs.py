@@ -1,22 +1,26 @@
-"""Find run directories and tell which variant (env, agent, net, seed) each one holds.
+"""Find run directories and tell which run (env, agent, net, seed, ...) each one holds.
 
 Shared by ``aggregate.py`` and ``collect_run.py``. A run directory is any folder that holds an
-``evaluations.csv`` (docs/CONTRACTS.md). Its variant is read, in this order, from
+``evaluations.csv`` (docs/CONTRACTS.md). :func:`read_run_info` reads its identity from
+``run.json`` (docs/runs.md), which every run since truck_lanes 0.3 writes. For older runs (the
+0.1 archive, the 0.2 grid) :func:`synthesize_run_json` builds the same record from
 
 1. ``.hydra/hydra.yaml`` (``hydra.runtime.choices`` of the ``env``/``agent``/``net`` groups),
-2. ``.hydra/config.yaml`` (the ``seed`` and ``experiment_name`` fields, and ``env``/``agent``/
-   ``net`` nodes, given as a string or as a mapping with a ``name`` or ``id`` field),
-3. the directory names of the contract layout ``.../<env>/<agent>-<net>/seed<k>``.
+2. ``.hydra/config.yaml`` (seed, experiment, total steps, the env's ``sim``/``reward``
+   overrides, and ``env``/``agent``/``net`` nodes as a string or a mapping with a ``name``),
+3. the directory names of the contract layout ``.../<env>/<agent>-<net>/seed<k>``,
+4. ``run.log`` (the code version, and the closing ``done:`` lines: steps and wall time),
 
-The first source that names a field wins; later sources fill only the gaps. This module never
-imports the ``truck_lanes`` package: ``experiments/`` reads results, nothing more.
+where the first source that names a field wins. This module never imports the
+``truck_lanes`` package: ``experiments/`` reads results, nothing more.
 """
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +28,11 @@ import yaml
 
 EVALUATIONS_CSV = "evaluations.csv"
 """File name of a run's evaluation log (docs/CONTRACTS.md)."""
+
+RUN_JSON = "run.json"
+"""File name of a run's self-description (docs/runs.md)."""
+
+ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
 
 ENVS = ("highway", "overtake")
 """Canonical scenario names, as in ``conf/env/<name>.yaml``."""
@@ -45,6 +54,8 @@ class RunInfo:
         seed: Training seed.
         experiment: The Hydra experiment the run came from (``experiment_name`` of its config,
             e.g. ``"paper_highway"`` or ``"smoke"``), or ``None`` when not recorded.
+        record: The run's ``run.json`` content (read, or synthesized for older runs).
+        synthesized: Whether ``record`` was synthesized (no ``run.json`` in the folder).
     """
 
     path: Path
@@ -53,6 +64,19 @@ class RunInfo:
     net: str
     seed: int
     experiment: str | None = None
+    record: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    synthesized: bool = True
+
+    @property
+    def status(self) -> str | None:
+        """``"running"``, ``"finished"`` or ``"interrupted"`` when known."""
+        value = self.record.get("status")
+        return str(value) if value is not None else None
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """``{"agent", "sim", "reward"}`` the env was built with."""
+        return dict(self.record.get("env_kwargs") or {})
 
     @property
     def variant(self) -> str:
@@ -92,6 +116,23 @@ def find_run_dirs(roots: Iterable[Path]) -> list[Path]:
     return sorted(found)
 
 
+def check_roots(roots: Iterable[Path]) -> None:
+    """Fail on a root folder that the user named but that does not exist.
+
+    :func:`find_run_dirs` ignores missing roots (default roots may not exist yet); a command
+    line that was given roots explicitly calls this first, so that a typo says the folder
+    does not exist instead of "no evaluations.csv found".
+
+    Raises:
+        FileNotFoundError: naming the first missing root.
+    """
+    for root in roots:
+        if not Path(root).exists():
+            raise FileNotFoundError(f"{root} does not exist")
+        if not Path(root).is_dir():
+            raise NotADirectoryError(f"{root} is not a folder")
+
+
 def _load_yaml(path: Path) -> Any:
     if not path.is_file():
         return None
@@ -114,8 +155,8 @@ def _name_of(node: Any) -> str | None:
     if isinstance(node, str):
         return node
     if isinstance(node, Mapping):
-        for field in ("name", "id", "scenario"):
-            value = node.get(field)
+        for key in ("name", "id", "scenario"):
+            value = node.get(key)
             if isinstance(value, str) and "${" not in value:
                 return value
     return None
@@ -161,17 +202,53 @@ def _from_dir_names(run_dir: Path) -> dict[str, Any]:
     return out
 
 
-def read_run_info(run_dir: Path) -> RunInfo:
-    """Work out which variant a run directory holds.
+_DONE = re.compile(r"done: ([\d,]+) steps in (\d+):(\d\d):(\d\d)")
+_VERSION = re.compile(r"truck_lanes (\d[\w.]*)(?:, git ([0-9a-f]+))?")
+_LOG_TIME = re.compile(r"^\[(\d{4}-\d\d-\d\d) (\d\d:\d\d:\d\d)")
+
+
+def _from_run_log(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "run.log"
+    if not path.is_file():
+        return {}
+    out: dict[str, Any] = {}
+    wall = 0.0
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        if "started" not in out and (m := _LOG_TIME.match(line)):
+            out["started"] = f"{m.group(1)}T{m.group(2)}"
+        if (m := _VERSION.search(line)) and "training " in line:
+            out["truck_lanes_version"], out["git_commit"] = m.group(1), m.group(2)
+        if m := _DONE.search(line):
+            out["done_timesteps"] = int(m.group(1).replace(",", ""))
+            wall += int(m.group(2)) * 3600 + int(m.group(3)) * 60 + int(m.group(4))
+    if wall:
+        out["wall_time_s"] = wall
+    return out
+
+
+def _last_evaluated_step(run_dir: Path) -> int | None:
+    path = run_dir / EVALUATIONS_CSV
+    if not path.is_file():
+        return None
+    lines = [ln for ln in path.read_text(encoding="utf-8").splitlines()[1:] if ln.strip()]
+    try:
+        return int(float(lines[-1].split(",")[0])) if lines else None
+    except ValueError:
+        return None
+
+
+def synthesize_run_json(run_dir: Path) -> dict[str, Any]:
+    """A ``run.json`` record for a run that has none, from its other files.
 
     Args:
-        run_dir: A folder holding ``evaluations.csv``.
+        run_dir: A run directory.
 
     Returns:
-        The run's variant.
+        The record in the ``run.json`` format (docs/runs.md); keys that no file tells are
+        ``None`` (``started``, ``updated``, ``git_commit`` ...).
 
     Raises:
-        ValueError: If env, agent, net or seed cannot be found in any of the three sources.
+        ValueError: If env, agent, net or seed cannot be found in any source.
     """
     run_dir = Path(run_dir)
     info: dict[str, Any] = {}
@@ -181,15 +258,90 @@ def read_run_info(run_dir: Path) -> RunInfo:
     missing = [k for k in ("env", "agent", "net", "seed") if k not in info]
     if missing:
         raise ValueError(
-            f"cannot tell the {', '.join(missing)} of run directory {run_dir}: no "
-            ".hydra/hydra.yaml or .hydra/config.yaml names it, and the path does not follow "
-            "<env>/<agent>-<net>/seed<k> (docs/CONTRACTS.md)"
+            f"cannot tell the {', '.join(missing)} of run directory {run_dir}: it has no "
+            "run.json, no .hydra/hydra.yaml or .hydra/config.yaml names it, and the path "
+            "does not follow <env>/<agent>-<net>/seed<k> (docs/CONTRACTS.md)"
         )
+    config = _load_yaml(run_dir / ".hydra" / "config.yaml")
+    config = config if isinstance(config, Mapping) else {}
+    env_node = config.get("env") if isinstance(config.get("env"), Mapping) else {}
+    train = config.get("train") if isinstance(config.get("train"), Mapping) else {}
+    scenario = _normalise_env(str(info["env"]))
+    agent = str(info["agent"]).lower()
+    log = _from_run_log(run_dir)
+    total = train.get("total_timesteps")
+    done = log.get("done_timesteps", _last_evaluated_step(run_dir))
+    status = None
+    if isinstance(total, int) and isinstance(done, int):
+        status = "finished" if done >= total else "interrupted"
+    record: dict[str, Any] = {
+        "format": 1,
+        "env_id": env_node.get("id") or ENV_IDS.get(scenario, scenario),
+        "scenario": scenario,
+        "env_kwargs": {
+            "agent": agent,
+            "sim": dict(env_node.get("sim") or {}),
+            "reward": dict(env_node.get("reward") or {}),
+        },
+        "agent": agent,
+        "net": str(info["net"]).lower(),
+        "seed": int(info["seed"]),
+        "total_timesteps": total,
+        "done_timesteps": done,
+        "status": status,
+        "last_checkpoint": None,
+        "truck_lanes_version": log.get("truck_lanes_version"),
+        "git_commit": log.get("git_commit"),
+        "started": log.get("started"),
+        "updated": None,
+        "wall_time_s": log.get("wall_time_s"),
+        "synthesized": True,
+    }
+    if info.get("experiment") is not None:
+        record["experiment_name"] = info["experiment"]
+    return record
+
+
+def read_run_json(run_dir: Path) -> dict[str, Any] | None:
+    """``run_dir/run.json`` as a dict, or ``None`` when absent or unreadable."""
+    path = Path(run_dir) / RUN_JSON
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    needed = ("scenario", "agent", "net", "seed")
+    return data if isinstance(data, dict) and all(k in data for k in needed) else None
+
+
+def read_run_info(run_dir: Path) -> RunInfo:
+    """Which run a run directory holds: from ``run.json``, else synthesized.
+
+    Args:
+        run_dir: A folder holding ``evaluations.csv``.
+
+    Returns:
+        The run's identity; ``record`` holds the whole ``run.json`` (read or synthesized).
+        Readers must tolerate missing optional keys (``replay``, ``safety`` ...).
+
+    Raises:
+        ValueError: If the run has no ``run.json`` and env, agent, net or seed cannot be
+            found in any other source.
+    """
+    run_dir = Path(run_dir)
+    record = read_run_json(run_dir)
+    synthesized = record is None
+    if record is None:
+        record = synthesize_run_json(run_dir)
+    experiment = record.get("experiment_name")
+    if experiment is None and not synthesized:
+        experiment = _from_config_yaml(run_dir).get("experiment")
     return RunInfo(
         path=run_dir,
-        env=_normalise_env(str(info["env"])),
-        agent=str(info["agent"]).lower(),
-        net=str(info["net"]).lower(),
-        seed=int(info["seed"]),
-        experiment=info.get("experiment"),
+        env=_normalise_env(str(record["scenario"])),
+        agent=str(record["agent"]).lower(),
+        net=str(record["net"]).lower(),
+        seed=int(record["seed"]),
+        experiment=experiment,
+        record=record,
+        synthesized=synthesized,
     )

@@ -6,6 +6,7 @@ buffer files) and carry known numbers, so the table cells can be checked by hand
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -424,7 +425,10 @@ def test_collect_copies_the_right_files(runs_root: Path, tmp_path: Path) -> None
         ".hydra/overrides.yaml",
         "final_model.zip",
         "COMMAND.txt",
+        "run.json",
     }
+    record = json.loads((dest / "run.json").read_text())  # synthesized: the run has none
+    assert record["synthesized"] and (record["scenario"], record["agent"]) == ("highway", "agent1")
     assert (dest / "evaluations.csv").read_bytes() == (src / "evaluations.csv").read_bytes()
     assert (dest / "final_model.zip").read_bytes() == b"final"
     command = (dest / "COMMAND.txt").read_text().splitlines()

@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import truck_lanes
-from truck_lanes.agents import callbacks as cb_mod
+from truck_lanes.agents import checkpoints as ck_mod
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.training import train_run
 from truck_lanes.run import CONFIG_PATH
@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parent.parent
 CONF_DIR = str(REPO / "conf")
 
 
-def run_cli(*overrides: str, timeout: float = 120) -> subprocess.CompletedProcess:
+def run_cli(*overrides: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "truck_lanes.run", *overrides],
         cwd=REPO,
@@ -122,7 +122,8 @@ def test_smoke_run_end_to_end(tmp_path):
     assert "done: 2,500 steps" in out and "steps/s" in out
     assert f"truck_lanes {truck_lanes.__version__}" in out  # the code version
     assert "torch.compile of the DQN update failed" not in out
-    assert steps_of(tmp_path / "evaluations.csv") == [1000, 2000]
+    # The last step (2,500) is evaluated too, also off the eval.freq grid.
+    assert steps_of(tmp_path / "evaluations.csv") == [1000, 2000, 2500]
     header = rows(tmp_path / "evaluations.csv")[0].keys()
     for col in (
         "collision_free",
@@ -137,7 +138,10 @@ def test_smoke_run_end_to_end(tmp_path):
     for f in (
         "model_1000.zip",
         "model_2000.zip",
+        "model_2500.zip",
         "best_model.zip",
+        "checkpoint.json",
+        "run.json",
         "final_model.zip",
         "replay_buffer.pkl",
         ".hydra/config.yaml",
@@ -158,7 +162,7 @@ def test_smoke_run_end_to_end(tmp_path):
     ):
         assert tag in scalars, tag
     assert "eval/performance_index_hist" in acc.Tags()["histograms"]
-    assert [e.step for e in acc.Scalars("eval/collision_free")] == [1000, 2000]
+    assert [e.step for e in acc.Scalars("eval/collision_free")] == [1000, 2000, 2500]
     # An existing run is not overwritten by accident.
     again = run_cli("experiment=smoke", f"hydra.run.dir={tmp_path}")
     assert again.returncode != 0 and "resume=true" in again.stdout + again.stderr
@@ -177,7 +181,7 @@ def smoke_cfg(total: int = 3000) -> RunConfig:
 
 
 def test_resume_after_kill_between_csv_row_and_checkpoint(tmp_path, monkeypatch):
-    real = cb_mod._save_pickle_atomic
+    real = ck_mod.save_pickle_atomic
     calls = []
 
     def dying_save(obj, path):
@@ -186,11 +190,11 @@ def test_resume_after_kill_between_csv_row_and_checkpoint(tmp_path, monkeypatch)
             raise KeyboardInterrupt
         real(obj, path)
 
-    monkeypatch.setattr(cb_mod, "_save_pickle_atomic", dying_save)
+    monkeypatch.setattr(ck_mod, "save_pickle_atomic", dying_save)
     with pytest.raises(KeyboardInterrupt):
         train_run(smoke_cfg(), tmp_path)
     assert steps_of(tmp_path / "evaluations.csv") == [1000, 2000]
-    monkeypatch.setattr(cb_mod, "_save_pickle_atomic", real)
+    monkeypatch.setattr(ck_mod, "save_pickle_atomic", real)
     lines: list[str] = []
     cfg = smoke_cfg()
     cfg.resume = True

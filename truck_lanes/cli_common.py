@@ -1,11 +1,38 @@
-"""Shared pieces of the one-shot command lines (``evaluate``, ``render``)."""
+"""Shared pieces of the command lines (``run``, ``evaluate``, ``render``).
+
+Errors (docs/runs.md, "Errors"): a user error (a config typo, a bad value, a missing file, a
+run directory that refuses) prints one line ``error: ...`` naming the problem and the fix and
+exits with status 2. ``--debug`` or ``HYDRA_FULL_ERROR=1`` shows the full trace instead.
+Anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import difflib
+import inspect
+import itertools
+import os
+import sys
+import textwrap
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
+
+EXIT_USER_ERROR = 2
+"""Exit status of a user error (as argparse uses)."""
+EXIT_INTERRUPTED = 130
+"""Exit status after Ctrl-C (128 + SIGINT)."""
+
+
+class UserError(Exception):
+    """An input the user can fix; the message says what and how."""
 
 
 def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
@@ -15,11 +42,16 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
         FileNotFoundError: A model path that does not exist.
         ValueError: An unknown policy name, naming the allowed ones.
     """
-    if spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists()):
+    if is_model_path(spec):
         from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
 
         return load_policy(spec)
     return make_policy(spec, scenario, agent, seed=seed)
+
+
+def is_model_path(spec: str) -> bool:
+    """Whether ``policy=spec`` names a model file rather than a scripted policy."""
+    return spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists())
 
 
 def quiet_defaults() -> list[Any]:
@@ -34,3 +66,324 @@ def quiet_defaults() -> list[Any]:
 def quiet_hydra() -> dict[str, Any]:
     """Hydra settings for a command that writes only its own outputs, in the caller's folder."""
     return {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False}}
+
+
+# --------------------------------------------------------------------------- appended keys
+
+
+def unknown_keys(cfg: DictConfig) -> Iterator[tuple[str, list[str]]]:
+    """``(dotted key, valid keys beside it)`` for each key that the schema lacks.
+
+    Hydra's ``+key=value`` appends a key even to a structured config; this walks every node
+    whose type is a dataclass and reports the keys that are no field of it.
+    """
+
+    def walk(node: DictConfig, prefix: str) -> Iterator[tuple[str, list[str]]]:
+        typ = OmegaConf.get_type(node)
+        if typ is None or not dataclasses.is_dataclass(typ):
+            return
+        fields = [f.name for f in dataclasses.fields(typ)]
+        for key in node.keys():
+            key = str(key)
+            if key not in fields:
+                yield prefix + key, [prefix + f for f in fields]
+                continue
+            child = node._get_node(key)
+            if isinstance(child, DictConfig) and not child._is_none():
+                yield from walk(child, f"{prefix}{key}.")
+
+    yield from walk(cfg, "")
+
+
+def check_known_keys(cfg: DictConfig) -> None:
+    """Fail on the first appended key that the schema lacks, naming the nearest valid one.
+
+    Raises:
+        UserError: naming the key and its nearest valid neighbour.
+    """
+    for key, valid in unknown_keys(cfg):
+        close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+        hint = f"did you mean {close[0]}?" if close else "valid keys here: " + ", ".join(valid)
+        raise UserError(f"unknown key {key} (appended with +{key}=...): {hint}")
+
+
+# --------------------------------------------------------------------------- help
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal under each field)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs: dict[str, str] = {}
+    for a, b in itertools.pairwise(body):
+        if (
+            isinstance(a, ast.AnnAssign)
+            and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)
+        ):
+            docs[a.target.id] = " ".join(b.value.value.split())
+    return docs
+
+
+def _default_of(f: dataclasses.Field[Any]) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return "???"
+
+
+def describe_fields(cls: type, prefix: str = "", skip: tuple[str, ...] = ()) -> list[str]:
+    """One help line per field of ``cls`` (recursing into nested dataclasses)."""
+    docs = field_docs(cls)
+    lines = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        value = _default_of(f)
+        if dataclasses.is_dataclass(value):
+            lines.append(
+                f"  {prefix}{f.name}.*: {(inspect.getdoc(type(value)) or '').splitlines()[0]}"
+            )
+            lines.extend(describe_fields(type(value), f"{prefix}{f.name}.", skip))
+            continue
+        doc = docs.get(f.name, "")
+        lines.append(f"    {prefix}{f.name}={value!r}" + (f"  {doc}" if doc else ""))
+    return lines
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is an input the user can fix (one line), not a bug (a traceback)."""
+    from hydra.errors import HydraException
+
+    return (
+        isinstance(
+            exc,
+            UserError
+            | ValueError
+            | FileNotFoundError
+            | FileExistsError
+            | PermissionError
+            | NotADirectoryError
+            | IsADirectoryError
+            | OmegaConfBaseException
+            | HydraException,
+        )
+        or type(exc).__name__ == "RunRefused"
+    )
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` (and of its cause, for Hydra's wrappers) on one line."""
+    parts: list[str] = []
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen and len(parts) < 3:
+        seen.add(id(e))
+        text = str(e).strip()
+        first = text.splitlines()[0].strip() if text else type(e).__name__
+        if first and first not in parts:
+            parts.append(first)
+        e = e.__cause__
+    msg = ": ".join(parts)
+    if isinstance(exc, OmegaConfBaseException) or isinstance(exc.__cause__, OmegaConfBaseException):
+        msg += " (see --help)"
+    return msg
+
+
+def debug_requested() -> bool:
+    """``--debug`` on the command line or ``HYDRA_FULL_ERROR=1`` in the environment."""
+    return "--debug" in sys.argv[1:] or os.environ.get("HYDRA_FULL_ERROR", "") == "1"
+
+
+def report_user_errors(fn: Callable[[], Any]) -> Any:
+    """Call ``fn``; a user error becomes one line on stderr and exit status 2.
+
+    Used inside a Hydra task (where Hydra would add lines of its own) and around the whole
+    command line (composition errors).
+    """
+    if _DEBUG[0]:
+        return fn()
+    try:
+        return fn()
+    except Exception as exc:
+        if not is_user_error(exc):
+            raise
+        print(f"error: {one_line(exc)}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_USER_ERROR) from None
+
+
+_DEBUG = [False]
+
+
+def cli_main(app: Callable[[], Any], help_text: Callable[[], str] | None = None) -> None:
+    """Run a ``@hydra.main`` app with one-line user errors (see the module docstring).
+
+    Args:
+        app: the decorated Hydra entry point.
+        help_text: prints this for ``--help``/``-h`` instead of Hydra's generic page.
+    """
+    _DEBUG[0] = debug_requested()
+    sys.argv = [a for a in sys.argv if a != "--debug"]
+    if help_text is not None and any(a in ("--help", "-h") for a in sys.argv[1:]):
+        print(help_text())
+        return
+    # Hydra then re-raises instead of printing its own, longer report; this decides.
+    previous = os.environ.get("HYDRA_FULL_ERROR")
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        report_user_errors(app)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        raise SystemExit(EXIT_INTERRUPTED) from None
+    finally:
+        if previous is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = previous
+
+
+# --------------------------------------------------------------------------- the model's env
+
+
+def plain(value: Any) -> Any:
+    """A DictConfig/ListConfig as plain Python containers; anything else unchanged."""
+    if OmegaConf.is_config(value):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over``'s entries, nested mappings merged key by key."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+VIEW_FIELDS = ("obs_range", "obs_lane_flags", "obs_speed", "scenario.ego_max_speed")
+"""What a trained network's input depends on besides the agent: Δs_max, the lane whose
+neighbours s2/s3 report, and the two speeds that normalise Δv and the ego speed."""
+
+
+def _view(scenario: str, sim: dict[str, Any]) -> dict[str, Any]:
+    from truck_lanes.envs.truck_env import make_sim_params
+
+    p = make_sim_params(scenario, sim)
+    return {
+        "obs_range": p.obs_range,
+        "obs_lane_flags": p.obs_lane_flags,
+        "obs_speed": p.obs_speed,
+        "scenario.ego_max_speed": p.scenario.ego_max_speed,
+    }
+
+
+def resolve_env(
+    policy: str,
+    env: str | None,
+    agent: str | None,
+    sim: Any,
+    force: bool,
+    printer: Callable[[str], None] = print,
+) -> tuple[str, dict[str, Any]]:
+    """The scenario and sim overrides to run ``policy`` on, by default its training env.
+
+    For a model, the env it was trained on comes from the model zip, else ``run.json`` or
+    ``.hydra/config.yaml`` beside it; ``env=`` and ``sim=`` apply on top. A change to what
+    the network sees (:data:`VIEW_FIELDS`) is refused, with the difference named, unless
+    ``force``; another ``agent`` is always refused (the network has its action count).
+
+    Raises:
+        UserError: such a change without ``force``, or another agent.
+    """
+    over = plain(sim) or {}
+    if not isinstance(over, dict):
+        raise UserError(f"sim={over!r} must be a mapping of SimParams fields, e.g. {{dt: 0.05}}")
+    if not is_model_path(policy):
+        return env or "highway", over
+    from truck_lanes.agents.checkpoints import model_env_spec  # lazy: torch, SB3
+
+    found = model_env_spec(Path(policy))
+    if found is None:
+        if not Path(policy).is_file():
+            raise FileNotFoundError(f"policy checkpoint not found: {policy}")
+        printer(
+            f"note: {policy} does not record its training env (no spec in the zip, no "
+            "run.json or .hydra/config.yaml beside it); using the defaults"
+        )
+        return env or "highway", over
+    spec, source = found
+    if agent is not None and agent != spec.agent:
+        raise UserError(
+            f"agent={agent!r} but {policy} was trained as {spec.agent} (from {source}); "
+            "leave agent unset for a model"
+        )
+    scenario = env or spec.scenario
+    merged = deep_merge(spec.sim, over)
+    trained, now = _view(spec.scenario, spec.sim), _view(scenario, merged)
+    changes = [f"{k} {trained[k]!r} -> {now[k]!r}" for k in VIEW_FIELDS if trained[k] != now[k]]
+    described = f"{spec.scenario} ({spec.env_id}), {spec.agent}, sim {spec.sim or '{}'}"
+    if changes and not force:
+        raise UserError(
+            f"{policy} was trained on {described} (from {source}); this run changes what "
+            f"it sees: {', '.join(changes)}. Pass force=true to run it anyway"
+        )
+    printer(f"env of {Path(policy).name}: {described}, from {source}")
+    if changes:
+        printer(f"warning: force=true: the model sees {', '.join(changes)}")
+    if scenario != spec.scenario or over:
+        printer(f"running on {scenario} with sim {merged or '{}'}")
+    return scenario, merged
+
+
+# --------------------------------------------------------------------------- output files
+
+
+def check_writable_file(path: Path, what: str) -> None:
+    """Fail now, not after the work, if ``path`` cannot be written; creates no folder.
+
+    Raises:
+        UserError: the folder is missing or not writable, naming it.
+    """
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UserError(
+            f"{what}={str(path)!r}: the folder {parent} does not exist; create it first"
+        )
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".probe-", delete=True):
+            pass
+    except OSError as exc:
+        raise UserError(
+            f"{what}={str(path)!r}: cannot write in {parent} ({exc.strerror or exc})"
+        ) from None
+    if path.is_dir():
+        raise UserError(f"{what}={str(path)!r} is a folder; name a file")
+
+
+def numba_cache_is_cold() -> bool:
+    """Whether the simulator's kernels are not yet in numba's on-disk cache."""
+    from truck_lanes import sim
+
+    env_dir = os.environ.get("NUMBA_CACHE_DIR")
+    where = Path(env_dir) if env_dir else Path(sim.__file__).parent / "__pycache__"
+    return not any(where.rglob("core.advance*.nbi")) if where.is_dir() else True
+
+
+def announce_compile(printer: Callable[[str], None] = print) -> None:
+    """Say that numba compiles the simulator before the silent first-use stall."""
+    if numba_cache_is_cold():
+        printer("compiling the simulator, once, ~7 s (numba caches it for later runs)")

@@ -1,4 +1,4 @@
-"""Render one episode of a policy to a GIF or MP4 (GitHub issue #2, item 4).
+"""Render one episode of a policy to a GIF or MP4 (docs/environments.md, "Rendering").
 
 Usage::
 
@@ -8,6 +8,10 @@ Usage::
 The file is written relative to the caller's folder; this CLI makes no Hydra run folder and
 no log files. There is one frame per decision (the simulator advances 1 s per step) plus the
 initial state, so the default of 4 fps plays the episode at 4x real time.
+
+A model is rendered on the env it was trained on, as ``truck_lanes.evaluate`` does
+(docs/runs.md, "Evaluating a run"). ``out``, ``fps`` and ``max_steps`` are checked before
+the episode runs, and no folder is created.
 """
 
 from __future__ import annotations
@@ -22,7 +26,19 @@ import hydra
 import numpy as np
 from hydra.core.config_store import ConfigStore
 
-from truck_lanes.cli_common import build_policy, quiet_defaults, quiet_hydra
+from truck_lanes.cli_common import (
+    UserError,
+    announce_compile,
+    build_policy,
+    check_known_keys,
+    check_writable_file,
+    cli_main,
+    describe_fields,
+    quiet_defaults,
+    quiet_hydra,
+    report_user_errors,
+    resolve_env,
+)
 from truck_lanes.envs import ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
 
@@ -33,8 +49,8 @@ VIDEO_SUFFIXES = (".gif", ".mp4")
 class RenderConfig:
     """Schema of the render CLI; unknown keys or wrong types fail when Hydra composes it."""
 
-    env: str = "highway"
-    """Scenario: ``highway`` or ``overtake``."""
+    env: str | None = None
+    """Scenario: ``highway`` or ``overtake``; default: the model's, else highway."""
     policy: str = "reference"
     """``reference``, ``stay``, ``random`` or a path to a trained model (``.zip``)."""
     agent: str | None = None
@@ -47,6 +63,10 @@ class RenderConfig:
     """Frames per second of the video; one frame is one 1 s decision."""
     max_steps: int | None = None
     """Stop after this many decisions; ``None`` runs to the episode's end."""
+    sim: dict[str, Any] = field(default_factory=dict)
+    """SimParams overrides, on top of a model's training env, e.g. {idm: {T: 1.2}}."""
+    force: bool = False
+    """Render even when env/sim change what the model sees (its observation)."""
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
 
@@ -71,7 +91,11 @@ class EpisodeSummary:
 
 
 def record_episode(
-    scenario: str, policy: Policy, seed: int = 0, max_steps: int | None = None
+    scenario: str,
+    policy: Policy,
+    seed: int = 0,
+    max_steps: int | None = None,
+    sim: dict[str, Any] | None = None,
 ) -> tuple[list[np.ndarray], EpisodeSummary]:
     """Run one episode of ``policy`` and draw a frame before the first and after each step.
 
@@ -81,6 +105,7 @@ def record_episode(
             action space.
         seed: Seed of ``env.reset``.
         max_steps: Stop after this many decisions; ``None`` runs to the episode's end.
+        sim: SimParams overrides of the env.
 
     Returns:
         The frames (``steps + 1`` of them, each ``(H, W, 3)`` uint8) and a summary.
@@ -90,14 +115,15 @@ def record_episode(
     """
     if scenario not in ENV_IDS:
         raise ValueError(f"env={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
-    env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array")
+    kwargs: dict[str, Any] = {"sim": sim} if sim else {}
+    env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array", **kwargs)
     try:
         obs, info = env.reset(seed=seed)
-        sim, rows = env.unwrapped.sim, np.zeros(1, dtype=np.int64)  # type: ignore[attr-defined]
+        bsim, rows = env.unwrapped.sim, np.zeros(1, dtype=np.int64)  # type: ignore[attr-defined]
         frames = [env.render()]
         steps, done = 0, False
         while not done and (max_steps is None or steps < max_steps):
-            action = policy.act(obs[None], sim, rows)
+            action = policy.act(obs[None], bsim, rows)
             obs, _, terminated, truncated, info = env.step(int(action[0]))
             frames.append(env.render())
             steps += 1
@@ -120,6 +146,7 @@ def check_out(out: str | Path) -> Path:
     Raises:
         ValueError: A suffix other than ``.gif`` or ``.mp4``.
         ImportError: An MP4 without the ``imageio-ffmpeg`` package.
+        UserError: A folder that does not exist or cannot be written.
     """
     path = Path(out)
     suffix = path.suffix.lower()
@@ -132,6 +159,7 @@ def check_out(out: str | Path) -> Path:
             "writing .mp4 needs the imageio-ffmpeg package: "
             "pip install imageio-ffmpeg, or write a .gif instead"
         )
+    check_writable_file(path, "out")
     return path
 
 
@@ -145,9 +173,7 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
     path = check_out(out)
     if not frames:
         raise ValueError("no frames to write")
-    if fps < 1:
-        raise ValueError(f"fps={fps!r} is out of range: allowed >= 1")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_fps(fps)
     if path.suffix.lower() == ".gif":
         import imageio.v3 as iio
 
@@ -163,29 +189,65 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
     return path
 
 
+def check_fps(fps: int) -> None:
+    """Raises ValueError unless ``fps >= 1``."""
+    if not isinstance(fps, int) or fps < 1:
+        raise ValueError(f"fps={fps!r} is out of range: allowed an integer >= 1")
+
+
 def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     """Build the policy named in ``cfg``, record one episode and write it to ``cfg.out``.
+
+    ``env``, ``out``, ``fps`` and ``max_steps`` are checked before the episode runs.
 
     Returns:
         The written file and the episode's summary.
     """
-    if cfg.env not in SCENARIOS:
+    if cfg.env is not None and cfg.env not in SCENARIOS:
         raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
-    check_out(cfg.out)  # fail before running the episode
-    policy = build_policy(cfg.policy, cfg.env, cfg.agent, seed=cfg.seed)
-    frames, summary = record_episode(cfg.env, policy, seed=cfg.seed, max_steps=cfg.max_steps)
+    check_out(cfg.out)
+    check_fps(cfg.fps)
+    if cfg.max_steps is not None and cfg.max_steps < 1:
+        raise UserError(
+            f"max_steps={cfg.max_steps!r} is out of range: allowed >= 1, or null for the whole "
+            "episode"
+        )
+    scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
+    policy = build_policy(cfg.policy, scenario, cfg.agent, seed=cfg.seed)
+    announce_compile()
+    frames, summary = record_episode(
+        scenario, policy, seed=cfg.seed, max_steps=cfg.max_steps, sim=sim
+    )
     return write_video(frames, cfg.out, cfg.fps), summary
 
 
-@hydra.main(version_base="1.3", config_path=None, config_name="render")
-def main(cfg: RenderConfig) -> None:
-    """Hydra entry point (``truck-lanes-render``): see the module docstring."""
-    path, s = render(cfg)
-    print(
-        f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} steps, "
-        f"distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
-        f"collision {s.collision}" + (", off road" if s.off_road else "")
+def help_text() -> str:
+    """``--help``: what the command does and every field with its meaning."""
+    return (
+        (__doc__ or "").strip()
+        + "\n\nFields (key=default  meaning):\n"
+        + "\n".join(describe_fields(RenderConfig, skip=("defaults", "hydra")))
+        + "\n\n--debug (or HYDRA_FULL_ERROR=1) shows the full trace of an error."
     )
+
+
+@hydra.main(version_base="1.3", config_path=None, config_name="render")
+def _hydra_main(cfg: RenderConfig) -> None:
+    def task() -> None:
+        check_known_keys(cfg)  # type: ignore[arg-type]
+        path, s = render(cfg)
+        print(
+            f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} "
+            f"steps, distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
+            f"collision {s.collision}" + (", off road" if s.off_road else "")
+        )
+
+    report_user_errors(task)
+
+
+def main() -> None:
+    """Entry point (``truck-lanes-render``): see the module docstring."""
+    cli_main(_hydra_main, help_text)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Train one of the paper's agents: ``python -m truck_lanes.run agent=agent1 net=fcnn seed=3``.
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
-hyperparameters (SPEC §7). Config groups (``conf/``): ``agent`` (agent1, agent2), ``net``
+hyperparameters (docs/training.md). Config groups (``conf/``): ``agent`` (agent1, agent2), ``net``
 (fcnn, cnn), ``env`` (highway, overtake) and ``experiment`` (e.g. ``smoke``, a tiny run).
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
@@ -9,22 +9,34 @@ ConfigStore, so a typo or a wrongly typed override fails at start and names the 
 Outputs go to Hydra's run directory, ``outputs/<env>/<agent>-<net>/seed<k>/`` (multirun:
 ``multirun/<experiment_name>/<env>/<agent>-<net>/seed<k>/``): ``tb/`` (TensorBoard),
 ``evaluations.csv``, ``model_<steps>.zip``, ``best_model.zip``, ``final_model.zip`` and
-``replay_buffer.pkl``. ``resume=true`` continues a killed run from its last checkpoint.
+``replay_buffer.pkl``, ``checkpoint.json`` and ``run.json`` (docs/runs.md).
+``resume=true`` continues a killed or interrupted run from its last checkpoint; Ctrl-C saves
+one and prints the command. A user error prints one line and exits with status 2
+(``--debug`` shows the trace).
 """
 
 from __future__ import annotations
 
 import importlib.util
 import logging
+import shlex
 from pathlib import Path
 
 import hydra
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.training import TrainSummary, train_run
+from truck_lanes.cli_common import (
+    announce_compile,
+    check_known_keys,
+    cli_main,
+    describe_fields,
+    report_user_errors,
+)
 
 log = logging.getLogger("truck_lanes.run")
 
@@ -49,6 +61,30 @@ cs = ConfigStore.instance()
 cs.store(name="run_schema", node=RunConfig)
 
 
+def _write_hydra_files(cfg: DictConfig, out_dir: Path) -> None:
+    """``.hydra/{config,hydra,overrides}.yaml``, as Hydra writes them.
+
+    ``conf/config.yaml`` turns Hydra's own writing off (``hydra.output_subdir: null``), so
+    that a refused resume leaves the run directory as it was; this writes them once the run
+    is accepted.
+    """
+    hc = HydraConfig.get()
+    folder = out_dir / ".hydra"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.yaml").write_text(OmegaConf.to_yaml(cfg), encoding="utf-8")
+    hydra_node = OmegaConf.create({"hydra": OmegaConf.to_container(hc, resolve=False)})
+    (folder / "hydra.yaml").write_text(OmegaConf.to_yaml(hydra_node), encoding="utf-8")
+    overrides = OmegaConf.create(list(hc.overrides.task))
+    (folder / "overrides.yaml").write_text(OmegaConf.to_yaml(overrides), encoding="utf-8")
+
+
+def _resume_command(out_dir: Path) -> str:
+    """The command that continues this run in ``out_dir``."""
+    task = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
+    words = ["python", "-m", "truck_lanes.run", *task, f"hydra.run.dir={out_dir}", "resume=true"]
+    return " ".join(shlex.quote(w) for w in words)
+
+
 def train(cfg: DictConfig | RunConfig, run_dir: str | Path | None = None) -> TrainSummary:
     """Train one run from a composed config.
 
@@ -59,16 +95,81 @@ def train(cfg: DictConfig | RunConfig, run_dir: str | Path | None = None) -> Tra
     Returns:
         The run's summary.
     """
+    hydra_cfg = cfg if isinstance(cfg, DictConfig) else None
+    if hydra_cfg is not None:
+        check_known_keys(hydra_cfg)
     run_cfg = cfg if isinstance(cfg, RunConfig) else OmegaConf.to_object(cfg)
     assert isinstance(run_cfg, RunConfig)
     out_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
-    return train_run(run_cfg, out_dir, printer=log.info)
+    on_accept = None
+    command = None
+    if hydra_cfg is not None and HydraConfig.initialized():
+        command = _resume_command(out_dir)
+
+        def on_accept() -> None:
+            assert hydra_cfg is not None
+            _write_hydra_files(hydra_cfg, out_dir)
+            announce_compile(log.info)
+
+    return train_run(
+        run_cfg, out_dir, printer=log.info, on_accept=on_accept, resume_command=command
+    )
+
+
+def help_text() -> str:
+    """``--help``: the config groups with their options, then every field with its meaning."""
+    conf = _conf_dir()
+    lines = [
+        "python -m truck_lanes.run [group=option ...] [key=value ...] [--debug]",
+        "",
+        "Train one of the paper's agents with Double DQN (docs/training.md); outputs go to",
+        "outputs/<env>/<agent>-<net>/seed<k>/ (docs/runs.md). Examples:",
+        "  python -m truck_lanes.run experiment=smoke          # a tiny run, well under a minute",
+        "  python -m truck_lanes.run agent=agent1 net=fcnn env=overtake seed=3",
+        "  python -m truck_lanes.run -m experiment=paper_highway hydra/launcher=local",
+        "",
+        "Config groups (group=option):",
+    ]
+    groups = {
+        "agent": "the agent, i.e. its action space",
+        "net": "the Q-network",
+        "env": "the scenario",
+        "experiment": "a preset: the paper's sweeps, or smoke (a tiny run)",
+        "hydra/launcher": "how a -m sweep runs its jobs (docs/sweeps.md)",
+    }
+    for group, what in groups.items():
+        options = sorted(p.stem for p in (conf / group).glob("*.yaml")) if conf else []
+        lines.append(f"  {group}: {', '.join(options)}  ({what})")
+    lines += ["", "Fields (key=default  meaning):"]
+    lines += describe_fields(RunConfig)
+    lines += [
+        "",
+        "resume=true continues the run in its folder; a changed config is refused (docs/runs.md).",
+        "--debug (or HYDRA_FULL_ERROR=1) shows the full trace of an error; --hydra-help shows",
+        "Hydra's own options.",
+    ]
+    return "\n".join(lines)
+
+
+def _conf_dir() -> Path | None:
+    if CONFIG_PATH.startswith("pkg://"):
+        spec = importlib.util.find_spec(CONFIG_PATH[len("pkg://") :])
+        locations = list(spec.submodule_search_locations or []) if spec else []
+        return Path(locations[0]) if locations else None
+    return Path(CONFIG_PATH)
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
-def main(cfg: DictConfig) -> float | None:
-    """Hydra entry point; returns the last evaluation's p̃ (for sweepers)."""
-    return train(cfg).last_performance_index
+def _hydra_main(cfg: DictConfig) -> float | None:
+    if HydraConfig.get().mode == RunMode.MULTIRUN:
+        return train(cfg).last_performance_index  # Hydra reports a failed job itself
+    result: TrainSummary = report_user_errors(lambda: train(cfg))
+    return result.last_performance_index
+
+
+def main() -> None:
+    """Entry point (``truck-lanes-run``); returns through Hydra (see the module docstring)."""
+    cli_main(_hydra_main, help_text)
 
 
 if __name__ == "__main__":

@@ -1,147 +1,65 @@
 """Training callbacks: the paper's periodic evaluation with checkpoints, and progress output.
 
 :class:`PaperEvalCallback` evaluates greedily every ``eval_freq`` env steps on the fixed
-evaluation seeds (SPEC §6) through :func:`truck_lanes.envs.evaluation.evaluate`, logs the
-results under ``eval/…`` to TensorBoard, appends a row to ``evaluations.csv`` and writes a
-checkpoint that :func:`find_resume_point` can continue from.
-
-Checkpoint protocol (so that a killed run loses and duplicates no evaluation row):
-
-1. append the row for step N to ``evaluations.csv`` (flushed);
-2. write ``model_N.zip`` (and ``best_model.zip`` when it is the best so far);
-3. write ``replay_buffer.pkl``, which records N in ``saved_at_timesteps``; the file is
-   written to a temporary name and renamed, so it is always complete.
-
-The buffer is the last thing written, so it names the newest consistent state: resume loads
-``model_<saved_at_timesteps>.zip`` and that buffer, and drops every csv row after N (a row
-written before a kill that came before step 3).
+evaluation seeds (docs/training.md) through :func:`truck_lanes.envs.evaluation.evaluate`, logs
+the results under ``eval/…`` to TensorBoard, appends a row to ``evaluations.csv`` and writes
+a checkpoint through :mod:`truck_lanes.agents.checkpoints`, which owns the protocol
+(docs/runs.md). The last step of a run is always evaluated, also when it is no multiple of
+``eval_freq``. :class:`InterruptCallback` turns a Ctrl-C into a clean stop between two steps.
 """
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
-import os
-import pickle
-import shutil
+import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from truck_lanes.agents.checkpoints import (
+    BEST_MODEL_FILE,
+    EVAL_CSV,
+    FINAL_MODEL_FILE,
+    REPLAY_BUFFER_FILE,
+    ResumePoint,
+    append_evaluation,
+    checkpoint_name,
+    read_evaluations,
+    save_checkpoint,
+    truncate_evaluations,
+)
 from truck_lanes.agents.policy import SB3Policy
+from truck_lanes.envs.evaluation import EvalResult, evaluate
 
 log = logging.getLogger(__name__)
 
-EVAL_CSV = "evaluations.csv"
-REPLAY_BUFFER_FILE = "replay_buffer.pkl"
-BEST_MODEL_FILE = "best_model.zip"
-FINAL_MODEL_FILE = "final_model.zip"
-
-
-def checkpoint_name(timesteps: int) -> str:
-    """File name of the checkpoint after ``timesteps`` env steps."""
-    return f"model_{timesteps}.zip"
-
-
-# --------------------------------------------------------------------------- csv helpers
-
-
-def read_evaluations(path: Path) -> list[dict[str, str]]:
-    """Rows of an ``evaluations.csv`` (empty if the file does not exist)."""
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def append_evaluation(path: Path, row: dict[str, float]) -> None:
-    """Append one row, writing the header first for a new file; flushed to disk."""
-    new = not path.is_file() or path.stat().st_size == 0
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def truncate_evaluations(path: Path, max_timesteps: int) -> int:
-    """Drop the rows after ``max_timesteps``; returns how many were dropped."""
-    rows = read_evaluations(path)
-    keep = [r for r in rows if int(float(r["timesteps"])) <= max_timesteps]
-    if len(keep) == len(rows):
-        return 0
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        if rows:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(keep)
-    os.replace(tmp, path)
-    return len(rows) - len(keep)
-
-
-# --------------------------------------------------------------------------- resume
-
-
-@dataclass(frozen=True)
-class ResumePoint:
-    """A consistent checkpoint to continue from."""
-
-    timesteps: int
-    """Env steps done at the checkpoint."""
-    model_path: Path
-    """The ``model_<timesteps>.zip``."""
-    replay_buffer_path: Path
-    """The ``replay_buffer.pkl`` saved right after it."""
-
-
-def find_resume_point(run_dir: Path) -> ResumePoint | None:
-    """The newest consistent checkpoint in ``run_dir``, or None if there is none.
-
-    Raises:
-        FileNotFoundError: the buffer names a checkpoint file that is missing.
-    """
-    buf = run_dir / REPLAY_BUFFER_FILE
-    if not buf.is_file():
-        return None
-    with buf.open("rb") as f:
-        buffer = pickle.load(f)
-    steps = int(getattr(buffer, "saved_at_timesteps", -1))
-    if steps < 0:
-        raise ValueError(f"{buf} does not record the step it was saved at")
-    model = run_dir / checkpoint_name(steps)
-    if not model.is_file():
-        raise FileNotFoundError(f"{buf} belongs to step {steps}, but {model} is missing")
-    return ResumePoint(steps, model, buf)
-
-
-def _save_pickle_atomic(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+__all__ = [
+    "BEST_MODEL_FILE",
+    "EVAL_CSV",
+    "FINAL_MODEL_FILE",
+    "REPLAY_BUFFER_FILE",
+    "InterruptCallback",
+    "PaperEvalCallback",
+    "ProgressCallback",
+    "TrainingInterrupted",
+    "checkpoint_name",
+    "format_duration",
+    "read_evaluations",
+    "truncate_evaluations",
+]
 
 
 # --------------------------------------------------------------------------- evaluation
 
 
-EvaluateFn = Callable[..., Any]
-
-
-def _default_evaluate() -> EvaluateFn:
-    from truck_lanes.envs.evaluation import evaluate  # the lead's harness (CONTRACTS.md)
-
-    return evaluate
+EvaluateFn = Callable[..., EvalResult]
 
 
 @dataclass
@@ -154,7 +72,7 @@ class EvalSummary:
 
 
 class PaperEvalCallback(BaseCallback):
-    """Greedy evaluation every ``eval_freq`` env steps, with checkpoints (SPEC §6).
+    """Greedy evaluation every ``eval_freq`` env steps, with checkpoints (docs/training.md).
 
     Args:
         run_dir: the run directory (Hydra's output dir).
@@ -164,9 +82,12 @@ class PaperEvalCallback(BaseCallback):
         action_names: names for ``eval/action_share/<name>``; default from the result.
         sim_overrides: nested SimParams overrides, as for ``gymnasium.make(..., sim=)``.
         seed_base: first evaluation seed; None = the harness default (EVAL_SEED_BASE).
-        evaluate_fn: the harness; default :func:`truck_lanes.envs.evaluation.evaluate`.
-        save_checkpoints: write ``model_<N>.zip`` and ``best_model.zip``.
-        save_replay_buffer: write ``replay_buffer.pkl`` (needed to resume).
+        evaluate_fn: the harness; default :func:`truck_lanes.envs.evaluation.evaluate`
+            (tests pass a stand-in).
+        save_checkpoints: write ``model_<N>.zip``, ``best_model.zip`` and the record.
+        save_replay_buffer: write ``replay_buffer.pkl`` (needed to resume with the buffer).
+        on_checkpoint: called with each checkpoint written (``train_run`` updates
+            ``run.json`` there).
         verbose: 1 logs a line per evaluation.
     """
 
@@ -183,6 +104,7 @@ class PaperEvalCallback(BaseCallback):
         evaluate_fn: EvaluateFn | None = None,
         save_checkpoints: bool = True,
         save_replay_buffer: bool = True,
+        on_checkpoint: Callable[[ResumePoint], None] | None = None,
         verbose: int = 1,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -195,13 +117,15 @@ class PaperEvalCallback(BaseCallback):
         self.action_names = tuple(action_names) if action_names is not None else None
         self.sim_overrides = sim_overrides
         self.seed_base = seed_base
-        self.evaluate_fn = evaluate_fn
+        self.evaluate_fn: EvaluateFn = evaluate_fn or evaluate
+        self.on_checkpoint = on_checkpoint
         self.save_checkpoints = save_checkpoints
         self.save_replay_buffer = save_replay_buffer
         self.best_score = (-math.inf, -math.inf)
         self.last: EvalSummary | None = None
         self.n_evaluations = 0
         self._next_eval = eval_freq
+        self._last_evaluated = -1
 
     @property
     def csv_path(self) -> Path:
@@ -210,8 +134,6 @@ class PaperEvalCallback(BaseCallback):
 
     def _init_callback(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        if self.evaluate_fn is None:
-            self.evaluate_fn = _default_evaluate()
         n = self.model.num_timesteps
         self._next_eval = (n // self.eval_freq + 1) * self.eval_freq
         # After a resume: the best score and the last evaluation from the rows kept.
@@ -219,6 +141,7 @@ class PaperEvalCallback(BaseCallback):
             score = (float(r["performance_index"]), float(r["collision_free"]))
             self.best_score = max(self.best_score, score)
             self.last = EvalSummary(int(float(r["timesteps"])), score[1], score[0])
+            self._last_evaluated = self.last.timesteps
 
     # SB3 calls on_step after env.step but before the transition is stored, the target and ε
     # are updated and the gradient step is done. A checkpoint there would miss that work,
@@ -231,6 +154,8 @@ class PaperEvalCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._maybe_evaluate()
+        if self.model.num_timesteps != self._last_evaluated:
+            self.evaluate_now()  # the run's last step, also off the eval_freq grid
 
     def _maybe_evaluate(self) -> None:
         n = self.model.num_timesteps
@@ -248,7 +173,6 @@ class PaperEvalCallback(BaseCallback):
         if self.seed_base is not None:
             kwargs["seed_base"] = self.seed_base
         t0 = time.perf_counter()
-        assert self.evaluate_fn is not None
         result = self.evaluate_fn(policy, self.scenario, **kwargs)
         eval_time = time.perf_counter() - t0
 
@@ -261,15 +185,16 @@ class PaperEvalCallback(BaseCallback):
         if is_best:
             self.best_score = score
         if self.save_checkpoints:
-            path = self.run_dir / checkpoint_name(steps)
-            self.model.save(path)
-            if is_best:
-                shutil.copyfile(path, self.run_dir / BEST_MODEL_FILE)
-        if self.save_replay_buffer and model.replay_buffer is not None:
-            buffer = model.replay_buffer
-            buffer.saved_at_timesteps = steps
-            _save_pickle_atomic(buffer, self.run_dir / REPLAY_BUFFER_FILE)
+            point = save_checkpoint(
+                self.run_dir,
+                model,
+                is_best=is_best,
+                save_replay_buffer=self.save_replay_buffer,
+            )
+            if self.on_checkpoint is not None:
+                self.on_checkpoint(point)
 
+        self._last_evaluated = steps
         self.n_evaluations += 1
         self.last = EvalSummary(steps, score[1], score[0])
         if self.verbose:
@@ -283,7 +208,7 @@ class PaperEvalCallback(BaseCallback):
             )
         return self.last
 
-    def _log(self, result: Any, row: dict[str, float]) -> None:
+    def _log(self, result: EvalResult, row: dict[str, float]) -> None:
         rec = self.logger.record
         rec("eval/collision_free", float(result.collision_free))
         rec("eval/performance_index", float(result.performance_index))
@@ -329,7 +254,6 @@ class ProgressCallback(BaseCallback):
         self._t0 = 0.0
         self._n0 = 0
         self._next_print = 0.0
-        self.lines: list[str] = []
 
     def _on_training_start(self) -> None:
         self._t0 = time.perf_counter()
@@ -364,7 +288,6 @@ class ProgressCallback(BaseCallback):
                 f" | last eval @ {last.timesteps:,}: collision-free {last.collision_free:.3f},"
                 f" p̃ {last.performance_index:.3f}"
             )
-        self.lines.append(line)
         self.printer(line)
         return line
 
@@ -375,3 +298,49 @@ def format_duration(seconds: float) -> str:
         return "?"
     s = round(seconds)
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class TrainingInterrupted(Exception):
+    """Raised between two env steps after a Ctrl-C, so that the run can checkpoint."""
+
+
+class InterruptCallback(BaseCallback):
+    """Catches the first Ctrl-C (SIGINT) and stops training at the next complete step.
+
+    SB3 stores a step's transition and trains after ``on_step``; the start of the next
+    rollout is the first point where step N is complete, so the stop happens there, and
+    ``train_run`` saves a checkpoint that resumes exactly. A second Ctrl-C stops at once
+    (KeyboardInterrupt, no checkpoint).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.requested = False
+        self._previous: Any = None
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def _on_training_start(self) -> None:
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+        except ValueError:  # not the main thread: leave Ctrl-C alone
+            self._previous = None
+
+    def _on_training_end(self) -> None:
+        self.restore()
+
+    def restore(self) -> None:
+        """Put the previous SIGINT handler back."""
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self.requested:
+            raise TrainingInterrupted

@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from truck_lanes import ENV_IDS
+
 AGENTS = ("agent1", "agent2")
 NETS = ("fcnn", "cnn")
 SCENARIOS = ("highway", "overtake")
@@ -63,17 +65,32 @@ class NetConfig:
 
 @dataclass
 class EnvConfig:
-    """The scenario (SPEC §3)."""
+    """The scenario (docs/environments.md): choose it with ``env=highway`` or ``env=overtake``."""
 
     name: str = "highway"
-    """Scenario name for the evaluation harness: "highway" or "overtake"."""
+    """The scenario, "highway" or "overtake"; it decides the env, the evaluation and the run
+    folder."""
     id: str = "TruckHighway-v0"
-    """Gymnasium id of the training env ("module:Id" imports the module first)."""
+    """Gymnasium id of the training env; must be the scenario's own id (or a custom
+    "module:Id" env of that scenario)."""
     sim: dict[str, Any] = field(default_factory=dict)
     """Nested SimParams overrides, e.g. {idm: {T: 1.2}}; applied to training and evaluation."""
+    reward: dict[str, Any] = field(default_factory=dict)
+    """RewardParams overrides, e.g. {lane_change: -0.5}; applied to training."""
 
     def __post_init__(self) -> None:
         _allowed("env.name", self.name, SCENARIOS)
+        for scenario, env_id in ENV_IDS.items():
+            if self.id == env_id and scenario != self.name:
+                raise ValueError(
+                    f"env.name={self.name!r} contradicts env.id={self.id!r} (the {scenario} "
+                    f"env): choose the scenario with env={self.name}, which sets both"
+                )
+        # Fail here, at start, naming the field, not at the first env step.
+        from truck_lanes.envs.truck_env import RewardParams, make_sim_params
+
+        make_sim_params(self.name, dict(self.sim))
+        RewardParams.from_overrides(dict(self.reward))
 
 
 @dataclass
@@ -148,16 +165,13 @@ class EvalConfig:
     """Evaluation episodes, on the fixed seeds seed_base + i."""
     seed_base: int | None = None
     """First evaluation seed; None = the harness's EVAL_SEED_BASE."""
-    harness: str = "truck_lanes.envs.evaluation:evaluate"
-    """The evaluation function, as "module:function" (CONTRACTS.md signature)."""
     save_replay_buffer: bool = True
-    """Save the replay buffer with every checkpoint (needed for resume)."""
+    """Save the replay buffer with every checkpoint; without it a resume continues with an
+    empty buffer."""
 
     def __post_init__(self) -> None:
         _positive("eval.freq", self.freq)
         _positive("eval.n_episodes", self.n_episodes)
-        if ":" not in self.harness:
-            raise ValueError(f"eval.harness={self.harness!r} must be 'module:function'")
 
 
 @dataclass
@@ -176,7 +190,7 @@ class RunConfig:
     experiment_name: str = "default"
     """Names multirun sweep folders: multirun/<experiment_name>/…."""
     device: str = "cpu"
-    """Torch device."""
+    """Torch device: cpu, cuda or cuda:<n> (one that this torch cannot use fails at start)."""
     torch_threads: int = 1
     """Torch intra-op threads; 1 is fastest for these small nets (SPEC §9)."""
     flush_denormal: bool = True

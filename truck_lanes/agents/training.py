@@ -7,8 +7,8 @@ tests and scripts can use them without composing a config.
 
 from __future__ import annotations
 
-import importlib
 import logging
+import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,15 +17,33 @@ from typing import Any
 
 import gymnasium as gym
 import torch as th
-from stable_baselines3.common.logger import TensorBoardOutputFormat, configure
+import yaml
+from omegaconf import OmegaConf
+from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 
 from truck_lanes.agents.callbacks import (
-    EVAL_CSV,
-    FINAL_MODEL_FILE,
+    InterruptCallback,
     PaperEvalCallback,
     ProgressCallback,
-    find_resume_point,
+    TrainingInterrupted,
     format_duration,
+)
+from truck_lanes.agents.checkpoints import (
+    CHECKPOINT_FILE,
+    ENV_SPEC_ATTR,
+    EVAL_CSV,
+    FINAL_MODEL_FILE,
+    RUN_JSON,
+    EnvSpec,
+    ResumePoint,
+    RunLock,
+    RunRecord,
+    RunRefused,
+    config_differences,
+    find_resume_point,
+    load_checkpoint,
+    save_checkpoint,
+    save_model_atomic,
     truncate_evaluations,
 )
 from truck_lanes.agents.config import RunConfig
@@ -39,28 +57,33 @@ LOG_INTERVAL_EPISODES = 100
 
 
 def configure_torch(threads: int = 1, flush_denormal: bool = True) -> None:
-    """One intra-op thread and flushed denormals: the fast setting here (SPEC §9)."""
+    """One intra-op thread and flushed denormals: the fast setting here (docs/training.md)."""
     th.set_num_threads(threads)
     th.set_flush_denormal(flush_denormal)
 
 
-def resolve(spec: str) -> Any:
-    """Import ``"package.module:attribute"``."""
-    module, _, attr = spec.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"cannot import {spec!r}: {exc}") from exc
+def env_spec(cfg: RunConfig) -> EnvSpec:
+    """The env of a run, as recorded in ``run.json`` and in each saved model."""
+    return EnvSpec(
+        env_id=cfg.env.id,
+        scenario=cfg.env.name,
+        agent=cfg.agent.name,
+        sim=dict(cfg.env.sim),
+        reward=dict(cfg.env.reward),
+    )
 
 
 def make_env(cfg: RunConfig) -> gym.Env:
-    """The training env, ``gymnasium.make(env.id, agent=agent.name[, sim=env.sim])``."""
+    """The training env, ``gymnasium.make(env.id, agent=, sim=env.sim, reward=env.reward)``."""
     import truck_lanes  # noqa: F401  (registers the Truck* ids)
 
-    kwargs: dict[str, Any] = {"agent": cfg.agent.name}
-    if cfg.env.sim:
-        kwargs["sim"] = cfg.env.sim
-    return gym.make(cfg.env.id, **kwargs)
+    spec = env_spec(cfg)
+    kwargs: dict[str, Any] = {"agent": spec.agent}
+    if spec.sim:
+        kwargs["sim"] = spec.sim
+    if spec.reward:
+        kwargs["reward"] = spec.reward
+    return gym.make(spec.env_id, **kwargs)
 
 
 def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
@@ -142,16 +165,10 @@ class TrainSummary:
         return s + f"; run dir {self.run_dir}"
 
 
-def code_version() -> str:
-    """``truck_lanes <version>``, plus the git commit when the package runs from a checkout.
-
-    Written into each run's log, so that a result can be traced to the code that made it.
-    """
-    import subprocess
-
+def git_commit() -> tuple[str | None, bool]:
+    """``(short sha, dirty)`` of the checkout the package runs from; ``(None, False)`` if none."""
     import truck_lanes
 
-    text = f"truck_lanes {truck_lanes.__version__}"
     here = Path(truck_lanes.__file__).parent
 
     def git(*args: str) -> str:
@@ -164,14 +181,140 @@ def code_version() -> str:
         # an installed copy somewhere below it).
         git("ls-files", "--error-unmatch", "__init__.py")
         sha = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):
-        return text  # an installed package, or no git
+        return None, False  # an installed package, or no git
+    return sha, dirty
+
+
+def code_version() -> str:
+    """``truck_lanes <version>``, plus the git commit when the package runs from a checkout.
+
+    Written into each run's log, so that a result can be traced to the code that made it.
+    """
+    import truck_lanes
+
+    text = f"truck_lanes {truck_lanes.__version__}"
+    sha, dirty = git_commit()
+    if sha is None:
+        return text
     return f"{text}, git {sha}" + (" (with uncommitted changes)" if dirty else "")
 
 
+def check_device(device: str) -> None:
+    """Fail on a torch device that this torch cannot use, instead of training elsewhere.
+
+    Raises:
+        ValueError: naming the device, why, and the fix.
+    """
+    try:
+        dev = th.device(device) if device != "auto" else th.device("cpu")
+    except RuntimeError as exc:
+        raise ValueError(
+            f"device={device!r} is no torch device ({exc}): use cpu, cuda or cuda:<n>"
+        ) from None
+    if dev.type == "cuda" and not th.cuda.is_available():
+        why = (
+            f"this torch ({th.__version__}) is built without CUDA"
+            if th.version.cuda is None
+            else "no CUDA GPU is visible"
+        )
+        raise ValueError(f"device={device!r} cannot be used: {why}; use device=cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= th.cuda.device_count():
+        raise ValueError(
+            f"device={device!r} cannot be used: only {th.cuda.device_count()} GPU(s) visible"
+        )
+
+
+RESUME_MAY_CHANGE = (
+    "resume",
+    "train.total_timesteps",
+    "train.compile_update",
+    "progress_interval_s",
+    "verbose",
+    "torch_threads",
+    "flush_denormal",
+    "device",
+    "experiment_name",
+    "eval.harness",
+)
+"""Keys a resume may change: how this process runs, and how far the run goes. Every other
+difference between the run's recorded config and the new one refuses the resume."""
+
+CONFIG_RECORD = Path(".hydra") / "config.yaml"
+"""The run's config, as Hydra writes it (``train_run`` writes it too, without Hydra)."""
+
+
+def config_tree(cfg: RunConfig) -> dict[str, Any]:
+    """``cfg`` as a plain nested dict, the form of ``.hydra/config.yaml``."""
+    tree = OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+    assert isinstance(tree, dict)
+    return tree  # type: ignore[return-value]
+
+
+def resume_differences(cfg: RunConfig, run_dir: Path) -> list[str]:
+    """How ``cfg`` differs from the config the run in ``run_dir`` was started with."""
+    path = run_dir / CONFIG_RECORD
+    old: dict[str, Any] | None = None
+    if path.is_file():
+        try:
+            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
+            old = loaded if isinstance(loaded, dict) else None
+        except (OSError, yaml.YAMLError):
+            old = None
+    new = config_tree(cfg)
+    diffs = []
+    if old is not None:
+        diffs = config_differences(old, new, config_tree(RunConfig()), RESUME_MAY_CHANGE)
+    record = RunRecord.read(run_dir)
+    if record is not None:
+        mine = env_spec(cfg)
+        for key, a, b in (
+            ("env_id", record.env.env_id, mine.env_id),
+            ("agent", record.env.agent, mine.agent),
+            ("net", record.net, cfg.net.name),
+            ("seed", record.seed, cfg.seed),
+            ("env_kwargs.sim", record.env.sim, mine.sim),
+            ("env_kwargs.reward", record.env.reward, mine.reward),
+        ):
+            if a != b and not any(key.split(".")[-1] in d for d in diffs):
+                diffs.append(f"run.json {key}: {a!r} -> {b!r}")
+    return diffs
+
+
 def _has_run(run_dir: Path) -> bool:
-    return (run_dir / EVAL_CSV).exists() or any(run_dir.glob("model_*.zip"))
+    return (
+        (run_dir / EVAL_CSV).exists()
+        or (run_dir / CHECKPOINT_FILE).exists()
+        or (run_dir / RUN_JSON).exists()
+        or any(run_dir.glob("model_*.zip"))
+    )
+
+
+class _TensorBoard(TensorBoardOutputFormat):
+    """SB3's TensorBoard output with a ``purge_step``, opening one event file, not two."""
+
+    def __init__(self, folder: str, purge_step: int | None) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(log_dir=folder, purge_step=purge_step)
+        self._is_closed = False
+
+
+def _tensorboard_logger(folder: Path, purge_step: int | None) -> Logger:
+    """SB3's logger with one TensorBoard writer: one event file per process, no empty ones.
+
+    After a resume, ``purge_step`` hides the killed process's events after the checkpoint,
+    so curves do not double.
+    """
+    return Logger(folder=str(folder), output_formats=[_TensorBoard(str(folder), purge_step)])
+
+
+def write_config_record(cfg: RunConfig, run_dir: Path) -> None:
+    """Write ``.hydra/config.yaml`` (for runs started without Hydra)."""
+    path = run_dir / CONFIG_RECORD
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)), encoding="utf-8")
 
 
 def train_run(
@@ -179,61 +322,149 @@ def train_run(
     run_dir: str | Path,
     *,
     printer: Callable[[str], None] | None = None,
+    on_accept: Callable[[], None] | None = None,
+    resume_command: str | None = None,
 ) -> TrainSummary:
-    """Train (or continue) one run in ``run_dir``; see ``docs/CONTRACTS.md`` for its files.
+    """Train (or continue) one run in ``run_dir``; docs/runs.md describes its files.
+
+    Nothing in ``run_dir`` changes until every check has passed; then ``on_accept`` runs
+    (the CLI writes ``.hydra/`` there) and training starts.
 
     Args:
         cfg: the run's configuration.
         run_dir: where TensorBoard logs, checkpoints and ``evaluations.csv`` go.
         printer: where progress lines go (default: this module's logger).
+        on_accept: called once the run directory is accepted, before anything is written.
+        resume_command: the command line that continues this run, printed after Ctrl-C.
 
     Returns:
         The run's summary.
 
     Raises:
-        FileExistsError: ``run_dir`` already holds a run and ``cfg.resume`` is false.
+        RunRefused: ``run_dir`` already holds a run and ``cfg.resume`` is false; a resume
+            with a changed config; another process uses ``run_dir``.
+        ValueError: an unusable ``cfg.device``.
+        KeyboardInterrupt: after Ctrl-C, once the checkpoint is saved.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     out = printer or log.info
+    check_device(cfg.device)
     configure_torch(cfg.torch_threads, cfg.flush_denormal)
     t0 = time.perf_counter()
+    with RunLock(run_dir) as lock:
+        point = _accept(cfg, run_dir)
+        if lock.stale_owner:
+            out(f"took over the stale lock of {lock.stale_owner}")
+        if point is not None and point.timesteps >= cfg.train.total_timesteps:
+            return _already_done(cfg, run_dir, point, out, t0)  # and leave it as it is
+        if on_accept is not None:
+            on_accept()
+        return _train(cfg, run_dir, point, out, t0, resume_command)
 
-    point = find_resume_point(run_dir) if cfg.resume else None
-    if not cfg.resume and _has_run(run_dir):
-        raise FileExistsError(
-            f"{run_dir} already holds a run (evaluations.csv or model_*.zip); pass resume=true "
-            "to continue it, or choose another seed or hydra.run.dir"
+
+def _accept(cfg: RunConfig, run_dir: Path) -> ResumePoint | None:
+    """The checks before anything is written; the checkpoint to resume from, if any."""
+    if not cfg.resume:
+        if _has_run(run_dir):
+            raise RunRefused(
+                f"{run_dir} already holds a run (evaluations.csv, run.json or model_*.zip): "
+                "pass resume=true to continue it, or choose another seed or hydra.run.dir"
+            )
+        return None
+    if not _has_run(run_dir):
+        return None
+    diffs = resume_differences(cfg, run_dir)
+    if diffs:
+        raise RunRefused(
+            f"resume refused: the config differs from the one {run_dir} was started with "
+            f"({'; '.join(diffs)}); resume with the run's settings, or start a new run "
+            "in another folder"
         )
+    return find_resume_point(run_dir)
+
+
+def _already_done(
+    cfg: RunConfig, run_dir: Path, point: ResumePoint, out: Callable[[str], None], t0: float
+) -> TrainSummary:
+    out(
+        f"{run_dir} is already at step {point.timesteps:,} of {cfg.train.total_timesteps:,}: "
+        "nothing to do (raise train.total_timesteps to train it further)"
+    )
+    return TrainSummary(
+        timesteps=point.timesteps,
+        steps_this_process=0,
+        wall_time=time.perf_counter() - t0,
+        resumed_from=point.timesteps,
+        n_evaluations=0,
+        last_collision_free=None,
+        last_performance_index=None,
+        best_performance_index=None,
+        run_dir=run_dir,
+    )
+
+
+def _train(
+    cfg: RunConfig,
+    run_dir: Path,
+    point: ResumePoint | None,
+    out: Callable[[str], None],
+    t0: float,
+    resume_command: str | None,
+) -> TrainSummary:
+    import truck_lanes
+
+    spec = env_spec(cfg)
     env = make_env(cfg)
+    previous = RunRecord.read(run_dir) if point is not None else None
     if point is not None:
-        model = DoubleDQN.load(point.model_path, env=env, device=cfg.device)
-        model.load_replay_buffer(point.replay_buffer_path)
+        loaded = load_checkpoint(
+            point,
+            # force_reset: a new process cannot continue the killed one's episode.
+            lambda p: DoubleDQN.load(p, env=env, device=cfg.device, force_reset=True),
+        )
+        model, point = loaded.model, loaded.point
+        for note in loaded.notes:
+            out(note)
         # How updates are computed is this process's choice, not the checkpoint's.
         model.compile_update = cfg.train.compile_update
-        # A new process cannot continue the killed process's episode: start a fresh one.
-        model._last_obs = None
         dropped = truncate_evaluations(run_dir / EVAL_CSV, point.timesteps)
         out(
             f"resuming from {point.model_path.name} (step {point.timesteps:,}, "
-            f"{model.replay_buffer.size():,} transitions in replay)"  # type: ignore[union-attr]
+            f"{model.replay_buffer.size():,} transitions in replay)"
             + (f"; dropped {dropped} evaluation row(s) after it" if dropped else "")
         )
     else:
-        if cfg.resume:
+        if cfg.resume and _has_run(run_dir):
             out(f"resume=true but {run_dir} has no checkpoint yet: starting from scratch")
-            truncate_evaluations(run_dir / EVAL_CSV, 0)
+        truncate_evaluations(run_dir / EVAL_CSV, -1)
+        write_config_record(cfg, run_dir)
         model = make_model(cfg, env)
+    setattr(model, ENV_SPEC_ATTR, spec.to_json())
 
-    logger = configure(str(run_dir / "tb"), ["tensorboard"])
-    if point is not None:
-        # Hide the killed process's events after the checkpoint, so curves do not double.
-        from torch.utils.tensorboard import SummaryWriter
+    sha, _ = git_commit()
+    record = RunRecord(
+        env=spec,
+        net=cfg.net.name,
+        seed=cfg.seed,
+        total_timesteps=cfg.train.total_timesteps,
+        done_timesteps=point.timesteps if point is not None else 0,
+        last_checkpoint=point.model_path.name if point is not None else None,
+        truck_lanes_version=truck_lanes.__version__,
+        git_commit=sha,
+    )
+    wall_before = 0.0
+    if previous is not None:
+        record.started, record.extra = previous.started, previous.extra
+        wall_before = previous.wall_time_s
+    record.write(run_dir)
 
-        for fmt in logger.output_formats:
-            if isinstance(fmt, TensorBoardOutputFormat):
-                fmt.writer.close()
-                fmt.writer = SummaryWriter(str(run_dir / "tb"), purge_step=point.timesteps + 1)
+    def on_checkpoint(p: ResumePoint) -> None:
+        record.done_timesteps, record.last_checkpoint = p.timesteps, p.model_path.name
+        record.wall_time_s = wall_before + time.perf_counter() - t0
+        record.write(run_dir)
+
+    logger = _tensorboard_logger(run_dir / "tb", point.timesteps + 1 if point else None)
     model.set_logger(logger)
 
     total = cfg.train.total_timesteps
@@ -244,24 +475,44 @@ def train_run(
         n_episodes=cfg.eval.n_episodes,
         sim_overrides=cfg.env.sim or None,
         seed_base=cfg.eval.seed_base,
-        evaluate_fn=resolve(cfg.eval.harness),
         save_replay_buffer=cfg.eval.save_replay_buffer,
+        on_checkpoint=on_checkpoint,
     )
     progress_cb = ProgressCallback(total, eval_cb, cfg.progress_interval_s, printer=out)
+    interrupt_cb = InterruptCallback()
     start = model.num_timesteps
     remaining = total - start
     out(
         f"training {cfg.agent.name}-{cfg.net.name} on {cfg.env.name}, seed {cfg.seed}: "
         f"{remaining:,} of {total:,} steps to go; run dir {run_dir}; {code_version()}"
     )
-    if remaining > 0:
+    try:
         model.learn(
             total_timesteps=remaining,
-            callback=[eval_cb, progress_cb],
+            callback=[eval_cb, progress_cb, interrupt_cb],
             log_interval=LOG_INTERVAL_EPISODES,
             reset_num_timesteps=point is None,
         )
-    model.save(run_dir / FINAL_MODEL_FILE)
+    except TrainingInterrupted:
+        p = save_checkpoint(run_dir, model, save_replay_buffer=cfg.eval.save_replay_buffer)
+        interrupt_cb.restore()
+        on_checkpoint(p)
+        record.status = "interrupted"
+        record.write(run_dir)
+        logger.close()
+        env.close()
+        out(
+            f"interrupted at step {p.timesteps:,}: saved {p.model_path.name}; continue with: "
+            + (resume_command or "the same command with resume=true")
+        )
+        raise KeyboardInterrupt from None
+    finally:
+        interrupt_cb.restore()
+    save_model_atomic(model, run_dir / FINAL_MODEL_FILE)
+    record.done_timesteps = model.num_timesteps
+    record.status = "finished"
+    record.wall_time_s = wall_before + time.perf_counter() - t0
+    record.write(run_dir)
     logger.close()
     env.close()
     last = eval_cb.last

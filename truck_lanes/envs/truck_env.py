@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -13,7 +14,15 @@ from gymnasium import spaces
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide
 from truck_lanes.sim.core import OBS_SIZE, BatchedSim
 from truck_lanes.sim.layout import E_COLL, E_DIST, E_LANE, E_NEAR, E_OFF, E_SET, E_TIME, V_V
-from truck_lanes.sim.params import SimParams, highway_scenario, overtake_scenario
+from truck_lanes.sim.params import (
+    ParamError,
+    ParamTypeError,
+    SimParams,
+    check_range,
+    check_types,
+    highway_scenario,
+    overtake_scenario,
+)
 
 SCENARIOS = ("highway", "overtake")
 
@@ -33,6 +42,34 @@ class RewardParams:
     lane_change: float = -1.0
     """Reward when a lane-change action is chosen [-]."""
 
+    def __post_init__(self) -> None:
+        check_types(self, "reward")
+        check_range(self.progress_scale > 0, "reward.progress_scale", "> 0", self.progress_scale)
+
+    @classmethod
+    def from_overrides(cls, reward: RewardParams | Mapping[str, Any] | None) -> RewardParams:
+        """``reward`` itself, the defaults (None), or the defaults with a mapping's fields.
+
+        Raises:
+            ParamError: an unknown field, a value out of range, or no mapping.
+        """
+        if reward is None:
+            return cls()
+        if isinstance(reward, cls):
+            return reward
+        if not isinstance(reward, Mapping):
+            raise ParamTypeError(
+                f"reward={reward!r} must be a RewardParams or a mapping of its fields, "
+                "e.g. {collision: -10}"
+            )
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(reward) - set(names))
+        if unknown:
+            raise ParamError(
+                f"unknown field reward.{unknown[0]!r}; allowed fields: {', '.join(names)}"
+            )
+        return cls(**reward)
+
 
 def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None) -> SimParams:
     """The simulation parameters of ``scenario``, with optional nested overrides.
@@ -44,6 +81,10 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
         raise ValueError(
             f"scenario={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}"
         )
+    if sim is not None and not isinstance(sim, SimParams | Mapping):
+        raise ParamTypeError(
+            f"sim={sim!r} must be a SimParams or a mapping of its fields, e.g. {{idm: {{T: 1.2}}}}"
+        )
     if isinstance(sim, SimParams):
         if sim.scenario.kind != scenario:
             raise ValueError(
@@ -52,7 +93,12 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
         return sim
     overrides = dict(sim or {})
     base_scenario = highway_scenario if scenario == "highway" else overtake_scenario
-    sc = base_scenario(**overrides.pop("scenario", {}))
+    sc_overrides = overrides.pop("scenario", {})
+    if not isinstance(sc_overrides, Mapping):
+        raise ParamTypeError(
+            f"sim.scenario={sc_overrides!r} must be a mapping of ScenarioParams fields"
+        )
+    sc = base_scenario(**sc_overrides)
     return SimParams(scenario=sc).replace(**overrides)
 
 
@@ -163,18 +209,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         self.agent = agent
         self.render_mode = render_mode
         self.params = make_sim_params(scenario, sim)
-        if reward is None:
-            reward = RewardParams()
-        elif isinstance(reward, dict):
-            names = {f.name for f in dataclasses.fields(RewardParams)}
-            unknown = set(reward) - names
-            if unknown:
-                raise ValueError(
-                    f"unknown field reward.{sorted(unknown)[0]!r}; allowed fields: "
-                    f"{', '.join(sorted(names))}"
-                )
-            reward = RewardParams(**reward)
-        self.reward_params = reward
+        self.reward_params = RewardParams.from_overrides(reward)
         self.action_names = ACTION_NAMES[agent]
         self.observation_space = observation_space()
         self.action_space = spaces.Discrete(len(self.action_names))

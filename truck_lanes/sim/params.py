@@ -7,15 +7,79 @@ code. A truck differs from a car only by its :class:`BodyParams` instance.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 T = TypeVar("T")
 
 
+class ParamError(ValueError):
+    """A parameter out of its range; the message names the field and the allowed values."""
+
+
+class ParamTypeError(ParamError, TypeError):
+    """A parameter of the wrong type; the message names the field and the type."""
+
+
 def _check(cond: bool, name: str, allowed: str, value: Any) -> None:
     if not cond:
-        raise ValueError(f"{name}={value!r} is out of range: allowed {allowed}")
+        raise ParamError(f"{name}={value!r} is out of range: allowed {allowed}")
+
+
+def check_range(cond: bool, name: str, allowed: str, value: Any) -> None:
+    """Raise :class:`ParamError` naming ``name``, ``value`` and ``allowed`` unless ``cond``."""
+    _check(cond, name, allowed, value)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _check_value(name: str, value: Any, hint: Any) -> None:
+    """Raise ParamTypeError unless ``value`` is of the annotated type (finite numbers)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is float:
+        if not _is_number(value):
+            raise ParamTypeError(f"{name}={value!r} must be a number, not {type(value).__name__}")
+        if not math.isfinite(value):
+            raise ParamError(f"{name}={value!r} is out of range: allowed a finite number")
+    elif hint is int:
+        if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+            raise ParamTypeError(f"{name}={value!r} must be an integer, not {type(value).__name__}")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ParamTypeError(f"{name}={value!r} must be a string, not {type(value).__name__}")
+    elif origin is tuple:
+        if not isinstance(value, tuple | list) or len(value) != len(args):
+            raise ParamTypeError(f"{name}={value!r} must be a pair [low, high]")
+        for i, (v, h) in enumerate(zip(value, args, strict=True)):
+            _check_value(f"{name}[{i}]", v, h)
+    elif args and type(None) in args:  # X | None
+        if value is not None:
+            (inner,) = [a for a in args if a is not type(None)]
+            _check_value(name, value, inner)
+    elif isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if not isinstance(value, hint):
+            raise ParamTypeError(
+                f"{name}={value!r} must be a mapping of {hint.__name__} fields, e.g. "
+                f"{{{dataclasses.fields(hint)[0].name}: ...}}"
+            )
+
+
+def check_types(obj: Any, where: str) -> None:
+    """Check every field of the dataclass ``obj`` against its annotation.
+
+    Raises:
+        ParamTypeError: a field of the wrong type, named ``<where>.<field>``.
+        ParamError: a float that is not finite.
+    """
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        _check_value(f"{where}.{f.name}", getattr(obj, f.name), hints[f.name])
 
 
 @dataclass(frozen=True)
@@ -36,6 +100,7 @@ class IDMParams:
     """Physical braking limit; every acceleration is clipped to it, also for gap ≤ 0 [m/s²]."""
 
     def __post_init__(self) -> None:
+        check_types(self, "idm")
         _check(self.d0 >= 0, "idm.d0", ">= 0", self.d0)
         _check(self.T >= 0, "idm.T", ">= 0", self.T)
         _check(self.a > 0, "idm.a", "> 0", self.a)
@@ -56,6 +121,7 @@ class MOBILParams:
     """Maximum safe deceleration imposed on the new follower [m/s²]."""
 
     def __post_init__(self) -> None:
+        check_types(self, "mobil")
         _check(self.politeness >= 0, "mobil.politeness", ">= 0", self.politeness)
         _check(self.b_safe > 0, "mobil.b_safe", "> 0", self.b_safe)
 
@@ -82,6 +148,15 @@ class BodyParams:
     """Trailer front ahead of the kingpin [m]."""
     trailer_rear: float = 0.0
     """Trailer rear behind the kingpin [m]."""
+
+    def __post_init__(self) -> None:
+        check_types(self, "body")
+        for name in ("wheelbase", "width"):
+            _check(getattr(self, name) > 0, f"body.{name}", "> 0", getattr(self, name))
+        for name in ("front_overhang", "rear_overhang", "trailer_wheelbase"):
+            _check(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
+        for name in ("trailer_front", "trailer_rear"):
+            _check(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
 
     @property
     def has_trailer(self) -> bool:
@@ -156,9 +231,20 @@ class LateralParams:
     """... and the tractor heading stays within this [rad]."""
 
     def __post_init__(self) -> None:
+        check_types(self, "lateral")
+        for name in ("k_far", "k_near", "k_int_ref", "far_min"):
+            _check(getattr(self, name) >= 0, f"lateral.{name}", ">= 0", getattr(self, name))
+        for name in ("v_ref", "v_sched_min", "done_lateral_error", "done_heading_error"):
+            _check(getattr(self, name) > 0, f"lateral.{name}", "> 0", getattr(self, name))
+        _check(
+            -4.0 <= self.k_int_exponent <= 4.0,
+            "lateral.k_int_exponent",
+            "[-4, 4]",
+            self.k_int_exponent,
+        )
         _check(self.near_distance > 0, "lateral.near_distance", "> 0", self.near_distance)
         _check(self.far_time > 0, "lateral.far_time", "> 0", self.far_time)
-        _check(self.max_steer > 0, "lateral.max_steer", "> 0", self.max_steer)
+        _check(0 < self.max_steer < math.pi / 2, "lateral.max_steer", "(0, π/2)", self.max_steer)
         _check(self.max_steer_rate > 0, "lateral.max_steer_rate", "> 0", self.max_steer_rate)
 
 
@@ -176,6 +262,7 @@ class TrafficParams:
     """A step between segments is a linear ramp over this distance [m]."""
 
     def __post_init__(self) -> None:
+        check_types(self, "traffic")
         for name in ("slow_range", "fast_range", "segment_range"):
             lo, hi = getattr(self, name)
             _check(0 <= lo <= hi, f"traffic.{name}", "0 <= low <= high", (lo, hi))
@@ -223,10 +310,18 @@ class ScenarioParams:
     """Give up (ValueError) after this many consecutive redraws [-]."""
 
     def __post_init__(self) -> None:
+        check_types(self, "scenario")
         _check(
             self.kind in ("highway", "overtake"), "scenario.kind", "'highway'|'overtake'", self.kind
         )
-        _check(self.n_lanes >= 1, "scenario.n_lanes", ">= 1", self.n_lanes)
+        _check(1 <= self.n_lanes <= 8, "scenario.n_lanes", "1..8", self.n_lanes)
+        for name in ("lane_width", "window", "reject_decel", "ego_max_speed"):
+            _check(getattr(self, name) > 0, f"scenario.{name}", "> 0", getattr(self, name))
+        for name in ("min_gap", "lead_gap"):
+            _check(getattr(self, name) >= 0, f"scenario.{name}", ">= 0", getattr(self, name))
+        lo, hi = self.oncoming_range
+        _check(0 <= lo <= hi, "scenario.oncoming_range", "0 <= low <= high", (lo, hi))
+        _check(self.max_rejections >= 1, "scenario.max_rejections", ">= 1", self.max_rejections)
         _check(
             0 <= self.ego_lane < self.n_lanes,
             "scenario.ego_lane",
@@ -302,7 +397,29 @@ class SimParams:
     front-axle centre; envs 0.1). See docs/environments.md, "Observation"."""
 
     def __post_init__(self) -> None:
+        check_types(self, "sim")
         _check(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
+        _check(
+            0 < self.decision_interval <= 10.0,
+            "sim.decision_interval",
+            "(0, 10] s",
+            self.decision_interval,
+        )
+        _check(self.near_distance >= 0, "sim.near_distance", ">= 0", self.near_distance)
+        # Δv / obs_speed must stay in the observation Box's [-2, 2]: the largest speed
+        # difference is a car against a stopped ego, or an oncoming car against the ego.
+        sc, tr = self.scenario, self.traffic
+        car_max = max(tr.slow_range[1], tr.fast_range[1])
+        spread = (
+            car_max + sc.ego_max_speed if sc.kind == "overtake" else max(car_max, sc.ego_max_speed)
+        )
+        _check(
+            self.obs_speed >= spread / 2,
+            "sim.obs_speed",
+            f">= {spread / 2:g} m/s (half the largest speed difference, so that Δv/obs_speed "
+            "stays in [-2, 2])",
+            self.obs_speed,
+        )
         _check(
             self.obs_distance is None or self.obs_distance > 0,
             "sim.obs_distance",
@@ -345,8 +462,13 @@ class SimParams:
         for key, value in overrides.items():
             _known(self, key, "sim")
             current = getattr(self, key)
-            if dataclasses.is_dataclass(current) and isinstance(value, dict):
-                kwargs[key] = _replace(current, value, key)
+            if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+                kwargs[key] = _replace(current, dict(value), key)
+            elif dataclasses.is_dataclass(current) and not isinstance(value, type(current)):
+                raise ParamTypeError(
+                    f"sim.{key}={value!r} must be a mapping of {type(current).__name__} "
+                    f"fields, e.g. {{{dataclasses.fields(current)[0].name}: ...}}"
+                )
             else:
                 kwargs[key] = value
         return dataclasses.replace(self, **kwargs)
@@ -355,10 +477,14 @@ class SimParams:
 def _known(obj: Any, key: str, where: str) -> None:
     names = [f.name for f in dataclasses.fields(obj)]
     if key not in names:
-        raise ValueError(f"unknown field {where}.{key!r}; allowed fields: {', '.join(names)}")
+        raise ParamError(f"unknown field {where}.{key!r}; allowed fields: {', '.join(names)}")
 
 
-def _replace(obj: T, overrides: dict[str, Any], where: str) -> T:
+def _replace(obj: T, overrides: Any, where: str) -> T:
+    if not isinstance(overrides, Mapping):
+        raise ParamTypeError(
+            f"{where}={overrides!r} must be a mapping of {type(obj).__name__} fields"
+        )
     for key in overrides:
         _known(obj, key, where)
     fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
