@@ -475,7 +475,11 @@ def test_collect_cli_sweep_root_and_existing_destination(runs_root: Path, tmp_pa
     assert "--force" in again.stderr
     forced = run_script("collect_run.py", runs_root, dest_root, "--force")
     assert forced.returncode == 0, forced.stderr
-    empty = run_script("collect_run.py", tmp_path / "nothing", dest_root)
+    missing = run_script("collect_run.py", tmp_path / "nothing", dest_root)
+    assert missing.returncode == 2
+    assert "nothing does not exist" in missing.stderr
+    (tmp_path / "empty").mkdir()
+    empty = run_script("collect_run.py", tmp_path / "empty", dest_root)
     assert empty.returncode == 2
     assert "no evaluations.csv found" in empty.stderr
 

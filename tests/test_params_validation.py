@@ -1,4 +1,4 @@
-"""Parameters are checked where they enter (docs/simulator.md): type and range of every field.
+"""Parameters are checked where they enter (docs/runs.md, "Errors"): type and range of each field.
 
 The parametrized cases are the inputs that were accepted, or failed far from their cause,
 before the checks. The property test feeds random parameter trees and actions to the env:

@@ -208,7 +208,7 @@ def test_config_typos_fail_at_compose_time():
 
     with initialize(version_base="1.3", config_path=None):
         cfg = compose("render", overrides=["seed=7", "max_steps=3"])
-        assert (cfg.env, cfg.policy, cfg.seed, cfg.max_steps) == ("highway", "reference", 7, 3)
+        assert (cfg.env, cfg.policy, cfg.seed, cfg.max_steps) == (None, "reference", 7, 3)
         with pytest.raises(ConfigCompositionException):
             compose("render", overrides=["sed=7"])
         with pytest.raises(ConfigCompositionException):

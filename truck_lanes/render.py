@@ -1,4 +1,4 @@
-"""Render one episode of a policy to a GIF or MP4 (docs/environments.md, "Rendering").
+"""Render one episode of a policy to a GIF or MP4 (docs/runs.md, "Evaluating a run").
 
 Usage::
 
@@ -146,7 +146,6 @@ def check_out(out: str | Path) -> Path:
     Raises:
         ValueError: A suffix other than ``.gif`` or ``.mp4``.
         ImportError: An MP4 without the ``imageio-ffmpeg`` package.
-        UserError: A folder that does not exist or cannot be written.
     """
     path = Path(out)
     suffix = path.suffix.lower()
@@ -159,7 +158,6 @@ def check_out(out: str | Path) -> Path:
             "writing .mp4 needs the imageio-ffmpeg package: "
             "pip install imageio-ffmpeg, or write a .gif instead"
         )
-    check_writable_file(path, "out")
     return path
 
 
@@ -174,6 +172,7 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
     if not frames:
         raise ValueError("no frames to write")
     check_fps(fps)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
         import imageio.v3 as iio
 
@@ -205,7 +204,7 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     """
     if cfg.env is not None and cfg.env not in SCENARIOS:
         raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
-    check_out(cfg.out)
+    check_writable_file(check_out(cfg.out), "out")  # no folder is created for the user
     check_fps(cfg.fps)
     if cfg.max_steps is not None and cfg.max_steps < 1:
         raise UserError(

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
+
+import numpy as np
 
 T = TypeVar("T")
 
@@ -36,7 +37,7 @@ def check_range(cond: bool, name: str, allowed: str, value: Any) -> None:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
 
 
 def _check_value(name: str, value: Any, hint: Any) -> None:
@@ -48,7 +49,7 @@ def _check_value(name: str, value: Any, hint: Any) -> None:
         if not math.isfinite(value):
             raise ParamError(f"{name}={value!r} is out of range: allowed a finite number")
     elif hint is int:
-        if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+        if not isinstance(value, int | np.integer) or isinstance(value, bool):
             raise ParamTypeError(f"{name}={value!r} must be an integer, not {type(value).__name__}")
     elif hint is str:
         if not isinstance(value, str):
