@@ -327,7 +327,7 @@ def test_ctrl_c_saves_a_checkpoint_and_prints_the_resume_command(tmp_path) -> No
     assert command.endswith("resume=true") and f"hydra.run.dir={run}" in command
     # The printed command continues the run (to a nearby end, for the test's time).
     words = command.split()[3:]
-    total = f"train.total_timesteps={(n // 300 + 2) * 300}"
+    total = f"train.total_timesteps={n + 50}"
     res = cli("run", *[w for w in words if not w.startswith("train.total_timesteps")], total)
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"resuming from model_{n}.zip" in res.stdout + res.stderr

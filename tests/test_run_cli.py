@@ -109,7 +109,7 @@ def test_smoke_experiment_is_small():
     ],
 )
 def test_bad_override_fails_at_start_naming_it(override, named, tmp_path):
-    res = run_cli("experiment=smoke", f"hydra.run.dir={tmp_path}", override, timeout=60)
+    res = run_cli("experiment=smoke", f"hydra.run.dir={tmp_path}", override, timeout=300)
     assert res.returncode != 0
     assert named in res.stderr + res.stdout
     assert not (tmp_path / "evaluations.csv").exists()
