@@ -22,6 +22,15 @@ from truck_lanes.envs.truck_env import RewardParams
 from truck_lanes.sim.params import ParamError, SimParams
 
 
+@pytest.fixture(autouse=True)
+def _subnormals_on():
+    """hypothesis draws subnormal floats; an in-process training run (other test modules)
+    may have left torch's flush-to-zero on for the whole process."""
+    import torch
+
+    torch.set_flush_denormal(False)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "named"),
     [

@@ -88,6 +88,12 @@ def one_line_error(res: subprocess.CompletedProcess, *needles: str) -> str:
     return lines[0]
 
 
+@pytest.fixture(autouse=True)
+def _restore_flush_denormal():
+    yield
+    torch.set_flush_denormal(False)  # train_run turns it on for the whole process
+
+
 def tiny_cfg(total: int = 600, **eval_kw) -> RunConfig:
     cfg = RunConfig()
     t = cfg.train
