@@ -1,9 +1,12 @@
 """End-to-end training speed of DoubleDQN against stock SB3 DQN (issue #3).
 
 Both run in this process, one after the other, on TruckHighway-v0 with Agent2, one thread,
-flushed denormals, one gradient step per env step, batch 32, the same network and RMSProp.
-Stock SB3 DQN is run as shipped (its max-over-target update, its predict path, its buffer and
-its default gradient clipping): that is the baseline the speed-up is measured against.
+flushed denormals. Every DoubleDQN is the model ``python -m truck_lanes.run net=<net>`` trains
+(the composed Hydra config, through ``make_model``), with a 100,000-transition replay memory
+and learning from step ``--warmup``; only the update engine differs between the rows. Stock
+SB3 DQN gets the same hyperparameters, network and RMSProp from that config and is run as
+shipped otherwise (its max-over-target update, its predict path, its buffer and its default
+gradient clipping): that is the baseline the speed-up is measured against.
 
 Measured: training steps/s after ``learning_starts`` (the steady state of a 2M-step run), and
 the time of one full evaluation (1,000 episodes, greedy). A 2M-step run evaluates 40 times, so
@@ -29,19 +32,24 @@ import time
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import torch as th
+from hydra import compose, initialize_config_dir, initialize_config_module
+from omegaconf import OmegaConf
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
 
 import truck_lanes  # noqa: F401
-from truck_lanes.agents import DoubleDQN, SB3Policy, net_policy_kwargs
-from truck_lanes.agents.dqn import RMSPROP_KWARGS
+from truck_lanes.agents import SB3Policy
+from truck_lanes.agents.config import RunConfig
+from truck_lanes.agents.dqn import paper_policy_kwargs
+from truck_lanes.agents.networks import net_policy_kwargs
+from truck_lanes.agents.training import make_env, make_model
 from truck_lanes.envs.evaluation import evaluate
+from truck_lanes.run import CONFIG_PATH
 
 PAPER_STEPS = 2_000_000
-PAPER_LEARNING_STARTS = 50_000
 PAPER_EVALS = 40
+BUFFER_SIZE = 100_000
 
 
 class Timer(BaseCallback):
@@ -69,44 +77,72 @@ class Timer(BaseCallback):
         return (self.n1 - self.n0) / (self.t1 - self.t0)
 
 
-def common_kwargs(net: str, impl: str, learning_starts: int) -> dict[str, Any]:
-    pk = net_policy_kwargs(net, impl=impl)  # type: ignore[arg-type]
-    pk["optimizer_class"] = th.optim.RMSprop
-    pk["optimizer_kwargs"] = dict(RMSPROP_KWARGS)
-    return dict(
-        policy_kwargs=pk,
-        learning_rate=2.5e-4,
-        buffer_size=100_000,
-        learning_starts=learning_starts,
-        batch_size=32,
-        gamma=0.99,
-        train_freq=1,
-        gradient_steps=1,
-        target_update_interval=30_000,
-        seed=0,
-        device="cpu",
+def _hydra_config() -> Any:
+    """Hydra's config search path of ``python -m truck_lanes.run``."""
+    if CONFIG_PATH.startswith("pkg://"):
+        return initialize_config_module(CONFIG_PATH.removeprefix("pkg://"), version_base="1.3")
+    return initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3")
+
+
+def run_config(net: str, learning_starts: int, *overrides: str) -> RunConfig:
+    """The config ``python -m truck_lanes.run`` composes for Agent2-``net`` on the highway."""
+    with _hydra_config():
+        cfg = compose(
+            "config",
+            overrides=[
+                "agent=agent2",
+                f"net={net}",
+                "env=highway",
+                "seed=0",
+                f"train.buffer_size={BUFFER_SIZE}",
+                f"train.learning_starts={learning_starts}",
+                *overrides,
+            ],
+        )
+    run_cfg = OmegaConf.to_object(cfg)
+    assert isinstance(run_cfg, RunConfig)
+    return run_cfg
+
+
+def stock_dqn(cfg: RunConfig, env: Any) -> DQN:
+    """SB3's own DQN with the config's hyperparameters, network and RMSProp."""
+    t = cfg.train
+    policy_kwargs = paper_policy_kwargs(
+        net_policy_kwargs(cfg.net.name, hidden=cfg.net.hidden, impl=cfg.net.conv_impl),  # type: ignore[arg-type]
+        rmsprop_alpha=t.rmsprop_alpha,
+        rmsprop_eps=t.rmsprop_eps,
+    )
+    return DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=t.learning_rate,
+        buffer_size=t.buffer_size,
+        learning_starts=t.learning_starts,
+        batch_size=t.batch_size,
+        gamma=t.gamma,
+        train_freq=t.train_freq,
+        gradient_steps=t.gradient_steps,
+        target_update_interval=t.target_update_interval,
+        # SB3's schedule is a fraction of the run: 1 → 0.1 within the timed steps.
+        exploration_fraction=0.25,
+        exploration_initial_eps=t.exploration_initial_eps,
+        exploration_final_eps=t.exploration_final_eps,
+        policy_kwargs=policy_kwargs,
+        seed=cfg.seed,
+        device=cfg.device,
     )
 
 
-def make_env() -> gym.Env:
-    return gym.make("TruckHighway-v0", agent="agent2")
-
-
 def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float, Any]:
-    kw = common_kwargs(net, impl, warmup)
-    if kind == "double_dqn":
-        model: DQN = DoubleDQN(env=make_env(), exploration_steps=500_000, **kw)
-    elif kind == "double_dqn_compiled":
-        # What `python -m truck_lanes.run` uses (train.compile_update=true); the compile
-        # happens at the first update, inside the warm-up, before the timer starts.
-        model = DoubleDQN(env=make_env(), exploration_steps=500_000, compile_update=True, **kw)
-    elif kind == "double_dqn_autograd":
-        # The same algorithm with torch autograd instead of the hand-written passes.
-        model = DoubleDQN(env=make_env(), exploration_steps=500_000, manual_grad=False, **kw)
+    """Train steps/s of one kind of model, timed after learning starts (and any compile)."""
+    if kind == "stock":
+        cfg = run_config(net, warmup, f"net.conv_impl={impl}")
+        model: DQN = stock_dqn(cfg, make_env(cfg))
     else:
-        model = DQN(
-            "MlpPolicy", make_env(), exploration_fraction=0.25, exploration_final_eps=0.1, **kw
-        )
+        compile_update = kind == "double_dqn_compiled"
+        cfg = run_config(net, warmup, f"train.compile_update={str(compile_update).lower()}")
+        extra = {"manual_grad": False} if kind == "double_dqn_autograd" else {}
+        model = make_model(cfg, make_env(cfg), **extra)
     # The timer starts 200 updates after learning starts: past any compile.
     timer = Timer(warmup + 200)
     model.learn(warmup + 200 + steps, callback=timer)
@@ -121,15 +157,17 @@ def eval_time(model: DQN) -> float:
 
 
 def projected(train_sps: float, warmup_sps: float, t_eval: float) -> float:
+    learning_starts = RunConfig().train.learning_starts
     return (
-        PAPER_LEARNING_STARTS / warmup_sps
-        + (PAPER_STEPS - PAPER_LEARNING_STARTS) / train_sps
+        learning_starts / warmup_sps
+        + (PAPER_STEPS - learning_starts) / train_sps
         + PAPER_EVALS * t_eval
     )
 
 
 def warmup_sps(n: int = 5000) -> float:
-    m = DoubleDQN(env=make_env(), **common_kwargs("cnn", "linear", 10**9))
+    cfg = run_config("cnn", 10**9)
+    m = make_model(cfg, make_env(cfg))
     t0 = time.perf_counter()
     m.learn(n)
     return n / (time.perf_counter() - t0)
@@ -180,11 +218,13 @@ def main() -> None:
         t_eval = eval_time(model)
         total = projected(ours, w_sps, t_eval)
         print(
-            f"\n[{net}] DoubleDQN: {ours:,.0f} train steps/s; evaluation (1000 episodes)"
+            f"\n[{net}] DoubleDQN, hand-written update uncompiled (train.compile_update=false):"
+            f" {ours:,.0f} train steps/s; evaluation (1000 episodes)"
             f" {t_eval:.2f} s; projected 2M-step run {total / 60:.1f} min"
             f" = {PAPER_STEPS / total:,.0f} end-to-end steps/s"
         )
         rec: dict[str, Any] = {
+            # The hand-written engine, uncompiled.
             "double_dqn_train_steps_per_s": ours,
             "eval_s": t_eval,
             "projected_2m_min": total / 60,
@@ -196,10 +236,11 @@ def main() -> None:
         rec.update(
             double_dqn_compiled_train_steps_per_s=comp,
             compiled_projected_2m_min=total_c / 60,
+            compile_gain_train=comp / ours,
         )
         print(
-            f"[{net}] DoubleDQN, compiled update (the CLI default): {comp:,.0f} train steps/s;"
-            f" projected 2M-step run {total_c / 60:.1f} min"
+            f"[{net}] DoubleDQN, compiled update (the default): {comp:,.0f} train steps/s;"
+            f" projected 2M-step run {total_c / 60:.1f} min; {comp / ours:.2f}x uncompiled"
         )
         auto, _ = run("double_dqn_autograd", net, "linear", max(steps // 2, 1500), args.warmup)
         rec["double_dqn_autograd_train_steps_per_s"] = auto

@@ -28,11 +28,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from hydra import compose, initialize_config_dir, initialize_config_module
+from omegaconf import OmegaConf
 from stable_baselines3.common.logger import configure
 
 import truck_lanes  # noqa: F401
-from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+from truck_lanes.agents import DoubleDQN
+from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.manual import ManualQNet
+from truck_lanes.agents.training import make_env, make_model
+from truck_lanes.run import CONFIG_PATH
 
 
 def per_call_us(fn: Callable[[], Any], reps: int) -> float:
@@ -44,28 +49,38 @@ def per_call_us(fn: Callable[[], Any], reps: int) -> float:
     return (time.perf_counter() - t0) / reps * 1e6
 
 
+def _hydra_config() -> Any:
+    """Hydra's config search path of ``python -m truck_lanes.run``."""
+    if CONFIG_PATH.startswith("pkg://"):
+        return initialize_config_module(CONFIG_PATH.removeprefix("pkg://"), version_base="1.3")
+    return initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3")
+
+
+def paper_model(net: str, learning_starts: int, **overrides: Any) -> DoubleDQN:
+    """The model ``python -m truck_lanes.run net=<net>`` trains (Agent2, highway), with a
+    50,000-transition replay memory and the given ``learning_starts``."""
+    with _hydra_config():
+        composed = compose(
+            "config",
+            overrides=[
+                f"net={net}",
+                "train.buffer_size=50000",
+                f"train.learning_starts={learning_starts}",
+            ],
+        )
+    cfg = OmegaConf.to_object(composed)
+    assert isinstance(cfg, RunConfig)
+    return make_model(cfg, make_env(cfg), **overrides)
+
+
 def profile(net: str, reps: int) -> dict[str, float]:
-    env = gym.make("TruckHighway-v0", agent="agent2")
-    model = DoubleDQN(
-        env=env,
-        policy_kwargs=net_policy_kwargs(net),
-        learning_starts=3000,
-        buffer_size=50_000,
-        seed=0,
-        compile_update=False,
-    )
+    model = paper_model(net, 3000, compile_update=False)
     model.learn(3000)  # fills the buffer with random-action transitions, no update yet
     batch = model.replay_buffer.sample_tensors(32)  # type: ignore[union-attr]
     obs, _, next_obs, _, _ = batch
     m_on, m_tg = model._m_online, ManualQNet(model.q_net_target)
     assert m_on is not None
-    auto = DoubleDQN(
-        env=gym.make("TruckHighway-v0", agent="agent2"),
-        manual_grad=False,
-        policy_kwargs=net_policy_kwargs(net),
-        learning_starts=10,
-        seed=0,
-    )
+    auto = paper_model(net, 10, manual_grad=False)
 
     def autograd_update() -> None:
         loss, _ = auto._loss(batch)
@@ -106,14 +121,7 @@ def profile(net: str, reps: int) -> dict[str, float]:
 
 def compiled_model(net: str) -> DoubleDQN:
     """A model on the CLI's default path (``compile_update=True``), past its compile."""
-    m = DoubleDQN(
-        env=gym.make("TruckHighway-v0", agent="agent2"),
-        policy_kwargs=net_policy_kwargs(net),
-        learning_starts=3000,
-        buffer_size=50_000,
-        seed=0,
-        compile_update=True,
-    )
+    m = paper_model(net, 3000)
     m.learn(3200)
     return m
 

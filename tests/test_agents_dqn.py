@@ -6,6 +6,8 @@ from stable_baselines3.common.buffers import NStepReplayBuffer
 from torch.nn import functional as F
 
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+from truck_lanes.agents.config import RunConfig, TrainConfig
+from truck_lanes.agents.training import make_model
 
 from .stub_env import StubTruckEnv
 
@@ -175,3 +177,72 @@ def test_n_updates_counts_every_gradient_step(engine, monkeypatch):
 def test_n_step_returns_are_rejected(kwargs):
     with pytest.raises(ValueError, match=r"n_steps=.*1-step updates only"):
         make(**kwargs)
+
+
+def test_the_class_and_the_cli_model_take_the_papers_values_from_one_source():
+    t = TrainConfig()
+    # The paper's Table II (Hoel et al. 2018), as TrainConfig's defaults hold them.
+    paper = (2.5e-4, 0.9, 1e-7, 0.99, 500_000, 50_000, 32, 30_000, 1, 1, 1.0, 0.1, 500_000, None)
+    assert (
+        t.learning_rate,
+        t.rmsprop_alpha,
+        t.rmsprop_eps,
+        t.gamma,
+        t.buffer_size,
+        t.learning_starts,
+        t.batch_size,
+        t.target_update_interval,
+        t.train_freq,
+        t.gradient_steps,
+        t.exploration_initial_eps,
+        t.exploration_final_eps,
+        t.exploration_steps,
+        t.max_grad_norm,
+    ) == paper
+    by_class = DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs("cnn"))
+    by_cli = make_model(RunConfig(), StubTruckEnv("agent2"))
+    for m in (by_class, by_cli):
+        assert (
+            m.learning_rate,
+            m.buffer_size,
+            m.learning_starts,
+            m.batch_size,
+            m.gamma,
+            m.target_update_interval,
+            m.train_freq.frequency,
+            m.gradient_steps,
+            m.exploration_steps,
+            m.exploration_initial_eps,
+            m.exploration_final_eps,
+            m.max_grad_norm,
+            m.drop_last_transition,
+            m.compile_update,
+        ) == (
+            t.learning_rate,
+            t.buffer_size,
+            t.learning_starts,
+            t.batch_size,
+            t.gamma,
+            t.target_update_interval,
+            t.train_freq,
+            t.gradient_steps,
+            t.exploration_steps,
+            t.exploration_initial_eps,
+            t.exploration_final_eps,
+            t.max_grad_norm,
+            t.drop_last_transition,
+            t.compile_update,
+        )
+        opt = m.policy.optimizer
+        group = opt.param_groups[0]
+        assert type(opt) is th.optim.RMSprop
+        assert (group["alpha"], group["eps"]) == (t.rmsprop_alpha, t.rmsprop_eps)
+        # Training runs the compiled hand-written update (built here, compiled at first use).
+        engine = m._hand_written_engine()
+        assert engine is not None and engine.compile_requested
+
+
+def test_make_model_takes_the_optimizer_settings_from_the_config():
+    cfg = RunConfig(train=TrainConfig(rmsprop_alpha=0.8, rmsprop_eps=1e-5, buffer_size=1000))
+    group = make_model(cfg, StubTruckEnv("agent2")).policy.optimizer.param_groups[0]
+    assert (group["alpha"], group["eps"]) == (0.8, 1e-5)

@@ -183,7 +183,3 @@ class PaperReplayBuffer(ReplayBuffer):
         return ReplayBufferSamples(
             b.observations, b.actions, b.next_observations, b.dones, b.rewards
         )
-
-    def stored_size(self) -> int:
-        """Number of transitions held."""
-        return self._upper()

@@ -78,7 +78,11 @@ class EnvConfig:
 
 @dataclass
 class TrainConfig:
-    """Double DQN hyperparameters (paper Table II, SPEC §7)."""
+    """Double DQN hyperparameters (paper Table II, SPEC §7).
+
+    The defaults are the one source of the paper's values: DoubleDQN takes its own defaults
+    from here.
+    """
 
     total_timesteps: int = 2_000_000
     """Env steps of the run (paper: 2M; 3M for Agent2-FCNN, see conf/agent_net)."""
@@ -113,9 +117,9 @@ class TrainConfig:
     drop_last_transition: bool = True
     """The paper's replay rule: do not store the last transition of a successful episode."""
     compile_update: bool = True
-    """``torch.compile`` each whole update: the same results, about 1.5x faster CNN training
-    on a CPU, after 10-40 s of compiling. Needs a C++ compiler; without one, training goes
-    on uncompiled with a warning. See DoubleDQN."""
+    """``torch.compile`` each whole update (CPU): the same results, faster, after 20-40 s of
+    compiling; the gain is measured in docs/training.md, "Speed". Needs a C++ compiler;
+    without one, training goes on uncompiled with a warning. See DoubleDQN."""
 
     def __post_init__(self) -> None:
         for name in (

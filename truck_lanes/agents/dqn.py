@@ -1,12 +1,14 @@
-"""Double DQN as trained in the paper (SPEC §7; Hoel et al. 2018, §II-B and §II-C.3).
+"""Double DQN as trained in the paper (Hoel et al. 2018, §II-B and §II-C.3; docs/training.md).
 
 :class:`DoubleDQN` is a subclass of SB3's :class:`~stable_baselines3.DQN`. It changes only
 what the paper needs, at SB3's hooks:
 
 * ``train()``: the Double DQN target ``r + γ·Q_target(s', argmax_a Q_online(s', a))``
-  (:meth:`DoubleDQN.double_q_target`), instead of SB3's ``max_a Q_target``; Huber loss with
-  δ = 1 (the paper's error clipping to [−1, 1]); no gradient-norm clipping unless
-  ``max_grad_norm`` is set.
+  (:func:`~truck_lanes.agents.manual.double_q_target`), instead of SB3's ``max_a Q_target``;
+  Huber loss with δ = 1 (the paper's error clipping to [−1, 1]); no gradient-norm clipping
+  unless ``max_grad_norm`` is set. A replay buffer whose samples carry importance-sampling
+  ``weights`` and ``indices`` (prioritized replay) gets weighted losses and, after each
+  update, ``update_priorities(indices, |δ|)``.
 * ε-greedy exploration that decays linearly over an absolute number of environment steps
   (paper: 1 → 0.1 over 500,000), computed from ``num_timesteps``, so it does not depend on
   the ``total_timesteps`` given to ``learn()`` and stays right after a resume.
@@ -16,12 +18,21 @@ what the paper needs, at SB3's hooks:
 * The replay rule of :class:`~truck_lanes.agents.buffers.PaperReplayBuffer`
   (``drop_last_transition``).
 
-The per-step work is trimmed without changing the algorithm: the training step samples
-plain tensors, does one online forward over ``cat(s, s')`` (for a small, overhead-bound net)
-and one target forward, and uses RMSprop's ``foreach`` kernels; action selection calls the
-Q-network directly instead of SB3's ``predict``. With ``compile_update=True`` (the default
-of ``python -m truck_lanes.run``) each update is one ``torch.compile``-d call that also returns
-the greedy action for the next step. Save and load go through SB3 (``DoubleDQN.load(path)``).
+The defaults are the paper's hyperparameters, taken from
+:class:`~truck_lanes.agents.config.TrainConfig`, their one source (``python -m
+truck_lanes.run`` builds the model from the same dataclass through
+:func:`~truck_lanes.agents.training.make_model`).
+
+Each update runs on one of two engines, the same mathematics (tests compare them):
+
+* SB3's autograd and ``torch.optim.RMSprop``: the reference, for any network and optimizer;
+* :class:`~truck_lanes.agents.manual.FusedUpdate`, the whole update written by hand for the
+  paper's two networks with plain RMSprop (``manual_grad``), as one function that
+  ``compile_update`` runs through ``torch.compile`` on a CPU; the compiled call also returns
+  the greedy action for the next step.
+
+Action selection calls the Q-network directly instead of SB3's ``predict``. Save and load
+go through SB3 (``DoubleDQN.load(path)``).
 """
 
 from __future__ import annotations
@@ -39,6 +50,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy
 
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
+from truck_lanes.agents.config import TrainConfig
 from truck_lanes.agents.manual import (
     FlatParams,
     FusedUpdate,
@@ -49,8 +61,8 @@ from truck_lanes.agents.manual import (
     huber_loss,
 )
 
-RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
-"""Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
+_PAPER = TrainConfig()
+"""The paper's hyperparameters (Table II): the defaults of TrainConfig are their one source."""
 
 FUSE_MAX_PARAMS = 50_000
 """Below this many parameters the net is overhead-bound and ``cat(s, s')`` is one forward;
@@ -69,12 +81,29 @@ def _samples_uniformly(buffer: ReplayBuffer | None) -> bool:
     return isinstance(buffer, PaperReplayBuffer) and type(buffer).sample is PaperReplayBuffer.sample
 
 
-def paper_policy_kwargs(policy_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Fill in the paper's optimizer (RMSProp) where ``policy_kwargs`` names none."""
+def paper_policy_kwargs(
+    policy_kwargs: dict[str, Any] | None = None,
+    *,
+    rmsprop_alpha: float = _PAPER.rmsprop_alpha,
+    rmsprop_eps: float = _PAPER.rmsprop_eps,
+) -> dict[str, Any]:
+    """``policy_kwargs`` with the paper's optimizer (RMSProp) where they name none.
+
+    Args:
+        policy_kwargs: SB3 policy arguments, e.g. from
+            :func:`~truck_lanes.agents.networks.net_policy_kwargs`.
+        rmsprop_alpha: RMSProp decay ρ (torch ``alpha``).
+        rmsprop_eps: RMSProp ε, outside the square root (see the module doc).
+    """
     kwargs = dict(policy_kwargs or {})
     if "optimizer_class" not in kwargs:
         kwargs["optimizer_class"] = th.optim.RMSprop
-        kwargs["optimizer_kwargs"] = {**RMSPROP_KWARGS, **kwargs.get("optimizer_kwargs", {})}
+        kwargs["optimizer_kwargs"] = {
+            "alpha": rmsprop_alpha,
+            "eps": rmsprop_eps,
+            "foreach": True,
+            **kwargs.get("optimizer_kwargs", {}),
+        }
     return kwargs
 
 
@@ -98,7 +127,8 @@ class DoubleDQN(DQN):
 
     Paper: https://arxiv.org/abs/1803.10056; Double DQN: https://arxiv.org/abs/1509.06461.
 
-    The arguments are SB3 DQN's, with these differences: the defaults are the paper's;
+    The arguments are SB3 DQN's, with these differences: the defaults are the paper's
+    (:class:`~truck_lanes.agents.config.TrainConfig`);
     ``exploration_fraction`` is replaced by ``exploration_steps`` (absolute); ``max_grad_norm``
     defaults to ``None`` (no clipping, as in the paper); ``drop_last_transition`` switches the
     paper's replay rule (used when ``replay_buffer_class`` is None or
@@ -118,7 +148,8 @@ class DoubleDQN(DQN):
         replay_buffer_class: defaults to :class:`PaperReplayBuffer`.
         replay_buffer_kwargs: extra buffer arguments.
         optimize_memory_usage: unsupported by PaperReplayBuffer.
-        n_steps: n-step returns; only 1 (the paper) with PaperReplayBuffer.
+        n_steps: must be 1: the update is the paper's 1-step target (n-step buffers are
+            rejected too).
         target_update_interval: N_update, env steps between target copies.
         exploration_steps: N_ε-end, env steps over which ε decays linearly.
         exploration_initial_eps: ε_start.
@@ -132,17 +163,16 @@ class DoubleDQN(DQN):
         verbose: SB3 verbosity.
         seed: seed of SB3's generators.
         device: torch device.
-        fuse_next_forward: one online forward over ``cat(s, s')`` in the autograd path;
+        fuse_next_forward: one online forward over ``cat(s, s')`` in the autograd engine;
             None = decide by size.
-        manual_grad: compute forward and backward passes by hand
-            (:mod:`truck_lanes.agents.manual`; the same gradients, far fewer ops); None = when
-            the network is supported, False = always autograd.
-        compile_update: with the hand-written passes, plain RMSprop and a CPU device, run
-            each whole update (batch gather, both forwards, target, backward, RMSprop) as
-            one ``torch.compile``-d function (:class:`~truck_lanes.agents.manual.FusedUpdate`):
-            the same mathematics, about 2.5x faster per update, after a compile of
-            20-40 s at the first update. Needs a C++ compiler; if compiling fails, training
-            goes on uncompiled with a warning.
+        manual_grad: update with the hand-written engine
+            (:class:`~truck_lanes.agents.manual.FusedUpdate`; the same gradients, far fewer
+            ops) where it applies: the paper's networks, plain RMSprop. None = where it
+            applies, False = always autograd, True = raise if the network is unsupported.
+        compile_update: run the hand-written engine through ``torch.compile`` (CPU only):
+            the same mathematics, faster after a compile of about 20-40 s at the first
+            update (docs/training.md, "Speed"). Needs a C++ compiler; if compiling fails,
+            training goes on uncompiled with a warning.
         _init_setup_model: SB3's constructor contract (load passes False).
     """
 
@@ -155,24 +185,24 @@ class DoubleDQN(DQN):
         self,
         policy: str | type[DQNPolicy] = "MlpPolicy",
         env: GymEnv | str | None = None,
-        learning_rate: float | Schedule = 2.5e-4,
-        buffer_size: int = 500_000,
-        learning_starts: int = 50_000,
-        batch_size: int = 32,
+        learning_rate: float | Schedule = _PAPER.learning_rate,
+        buffer_size: int = _PAPER.buffer_size,
+        learning_starts: int = _PAPER.learning_starts,
+        batch_size: int = _PAPER.batch_size,
         tau: float = 1.0,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gamma: float = _PAPER.gamma,
+        train_freq: int | tuple[int, str] = _PAPER.train_freq,
+        gradient_steps: int = _PAPER.gradient_steps,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
         n_steps: int = 1,
-        target_update_interval: int = 30_000,
-        exploration_steps: int = 500_000,
-        exploration_initial_eps: float = 1.0,
-        exploration_final_eps: float = 0.1,
-        max_grad_norm: float | None = None,
-        drop_last_transition: bool = True,
+        target_update_interval: int = _PAPER.target_update_interval,
+        exploration_steps: int = _PAPER.exploration_steps,
+        exploration_initial_eps: float = _PAPER.exploration_initial_eps,
+        exploration_final_eps: float = _PAPER.exploration_final_eps,
+        max_grad_norm: float | None = _PAPER.max_grad_norm,
+        drop_last_transition: bool = _PAPER.drop_last_transition,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -181,7 +211,7 @@ class DoubleDQN(DQN):
         device: th.device | str = "auto",
         fuse_next_forward: bool | None = None,
         manual_grad: bool | None = None,
-        compile_update: bool = True,
+        compile_update: bool = _PAPER.compile_update,
         _init_setup_model: bool = True,
     ) -> None:
         if exploration_steps <= 0:

@@ -103,9 +103,6 @@ class VehicleConvExtractor(BaseFeaturesExtractor):
         return F.max_pool1d(x, kernel_size=x.shape[2]).squeeze(2)
 
 
-NetName = Literal["fcnn", "cnn"]
-
-
 def net_policy_kwargs(
     net: str,
     *,

@@ -29,7 +29,7 @@ from truck_lanes.agents.callbacks import (
     truncate_evaluations,
 )
 from truck_lanes.agents.config import RunConfig
-from truck_lanes.agents.dqn import DoubleDQN
+from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
 from truck_lanes.agents.networks import net_policy_kwargs
 
 log = logging.getLogger(__name__)
@@ -63,22 +63,27 @@ def make_env(cfg: RunConfig) -> gym.Env:
     return gym.make(cfg.env.id, **kwargs)
 
 
-def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
-    """A fresh :class:`DoubleDQN` with the configured network and hyperparameters."""
+def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQN:
+    """A fresh :class:`DoubleDQN` with the configured network and hyperparameters.
+
+    Args:
+        cfg: the run's configuration (``cfg.train`` defaults to the paper's hyperparameters).
+        env: the training env.
+        **overrides: further ``DoubleDQN`` arguments, over the configured ones (benchmarks
+            and tests, e.g. ``manual_grad=False``).
+    """
     t = cfg.train
-    policy_kwargs = net_policy_kwargs(
-        cfg.net.name,
-        hidden=cfg.net.hidden,
-        n_filters=cfg.net.n_filters,
-        impl=cfg.net.conv_impl,  # type: ignore[arg-type]  # validated by NetConfig
+    policy_kwargs = paper_policy_kwargs(
+        net_policy_kwargs(
+            cfg.net.name,
+            hidden=cfg.net.hidden,
+            n_filters=cfg.net.n_filters,
+            impl=cfg.net.conv_impl,  # type: ignore[arg-type]  # validated by NetConfig
+        ),
+        rmsprop_alpha=t.rmsprop_alpha,
+        rmsprop_eps=t.rmsprop_eps,
     )
-    policy_kwargs["optimizer_class"] = th.optim.RMSprop
-    policy_kwargs["optimizer_kwargs"] = {
-        "alpha": t.rmsprop_alpha,
-        "eps": t.rmsprop_eps,
-        "foreach": True,
-    }
-    return DoubleDQN(
+    kwargs: dict[str, Any] = dict(
         policy="MlpPolicy",
         env=env,
         learning_rate=t.learning_rate,
@@ -100,6 +105,7 @@ def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
         device=cfg.device,
         verbose=cfg.verbose,
     )
+    return DoubleDQN(**{**kwargs, **overrides})
 
 
 @dataclass(frozen=True)
