@@ -2,16 +2,21 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from torch.nn import functional as F
 
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+from truck_lanes.agents.config import RunConfig, TrainConfig
+from truck_lanes.agents.training import make_model
 
 from .stub_env import StubTruckEnv
 
 
 def make(net="cnn", **kw) -> DoubleDQN:
+    """A model on the hand-written engine, uncompiled (the same function training compiles)."""
     kw.setdefault("buffer_size", 5000)
     kw.setdefault("seed", 0)
+    kw.setdefault("compile_update", False)
     return DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs(net), **kw)
 
 
@@ -28,7 +33,7 @@ def test_double_q_target_hand_computed():
 
 
 @pytest.mark.parametrize("net", ["cnn", "fcnn"])
-def test_loss_is_huber_on_double_q_targets_fused_or_not(net):
+def test_loss_is_huber_on_double_q_targets_with_or_without_cat_forward(net):
     m = make(net, learning_starts=100)
     m.learn(300)
     th.manual_seed(5)
@@ -41,16 +46,22 @@ def test_loss_is_huber_on_double_q_targets_fused_or_not(net):
     td = (q - y).detach()
     expected = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5).mean()
     grads = []
-    for fuse in (True, False):
-        m._fuse = fuse
-        loss = m._loss(batch)
+    for cat in (True, False):
+        m._cat_next_obs = cat
+        loss, td_abs = m._loss(batch)
         th.testing.assert_close(loss, expected)
+        th.testing.assert_close(td_abs, td.abs().view(-1))
         m.policy.optimizer.zero_grad()
         loss.backward()
         grads.append([p.grad.clone() for p in m.q_net.parameters()])
     for g1, g2 in zip(*grads, strict=True):
         th.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-7)
     th.testing.assert_close(F.smooth_l1_loss(q, y, beta=1.0), expected)
+    # Weighted per sample (prioritized replay): mean_i w_i·Huber(δ_i).
+    w = th.linspace(0.1, 1.0, 32)
+    loss, _ = m._loss(batch, w)
+    huber = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5).view(-1)
+    th.testing.assert_close(loss, (w * huber).mean())
 
 
 def test_train_step_is_one_plain_rmsprop_step_without_clipping():
@@ -71,7 +82,7 @@ def test_train_step_is_one_plain_rmsprop_step_without_clipping():
     v_before = [opt.state[p]["square_avg"].clone() for p in m.q_net.parameters()]
     rng = th.get_rng_state()
     batch = m.replay_buffer.sample_tensors(32)
-    loss = m._loss(batch)
+    loss, _ = m._loss(batch)
     grads = th.autograd.grad(loss, list(m.q_net.parameters()))
     th.set_rng_state(rng)
     m.train(gradient_steps=1, batch_size=32)
@@ -139,3 +150,99 @@ def test_save_load_round_trip_gives_same_actions(tmp_path):
         m.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True
     ):
         assert th.equal(p, q)
+
+
+@pytest.mark.parametrize(
+    "engine", ["autograd", "hand-written", "hand-written, compile_update=True (compiler stubbed)"]
+)
+def test_n_updates_counts_every_gradient_step(engine, monkeypatch):
+    if engine == "autograd":
+        m = make(learning_starts=100, manual_grad=False)
+    elif engine == "hand-written":
+        m = make(learning_starts=100)
+    else:  # the path of real runs, without the wait for a compile
+        monkeypatch.setattr(th, "compile", lambda fn, **kwargs: fn)
+        m = make(learning_starts=100, compile_update=True)
+    m.learn(300)  # updates after steps 101…300
+    assert m._n_updates == 200
+    assert m.logger.name_to_value["train/n_updates"] == 200
+    m.train(gradient_steps=3, batch_size=32)
+    assert m._n_updates == 203
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"n_steps": 3}, {"n_steps": 0}, {"replay_buffer_class": NStepReplayBuffer}],
+)
+def test_n_step_returns_are_rejected(kwargs):
+    with pytest.raises(ValueError, match=r"n_steps=.*1-step updates only"):
+        make(**kwargs)
+
+
+def test_the_class_and_the_cli_model_take_the_papers_values_from_one_source():
+    t = TrainConfig()
+    # The paper's Table II (Hoel et al. 2018), as TrainConfig's defaults hold them.
+    paper = (2.5e-4, 0.9, 1e-7, 0.99, 500_000, 50_000, 32, 30_000, 1, 1, 1.0, 0.1, 500_000, None)
+    assert (
+        t.learning_rate,
+        t.rmsprop_alpha,
+        t.rmsprop_eps,
+        t.gamma,
+        t.buffer_size,
+        t.learning_starts,
+        t.batch_size,
+        t.target_update_interval,
+        t.train_freq,
+        t.gradient_steps,
+        t.exploration_initial_eps,
+        t.exploration_final_eps,
+        t.exploration_steps,
+        t.max_grad_norm,
+    ) == paper
+    by_class = DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs("cnn"))
+    by_cli = make_model(RunConfig(), StubTruckEnv("agent2"))
+    for m in (by_class, by_cli):
+        assert (
+            m.learning_rate,
+            m.buffer_size,
+            m.learning_starts,
+            m.batch_size,
+            m.gamma,
+            m.target_update_interval,
+            m.train_freq.frequency,
+            m.gradient_steps,
+            m.exploration_steps,
+            m.exploration_initial_eps,
+            m.exploration_final_eps,
+            m.max_grad_norm,
+            m.drop_last_transition,
+            m.compile_update,
+        ) == (
+            t.learning_rate,
+            t.buffer_size,
+            t.learning_starts,
+            t.batch_size,
+            t.gamma,
+            t.target_update_interval,
+            t.train_freq,
+            t.gradient_steps,
+            t.exploration_steps,
+            t.exploration_initial_eps,
+            t.exploration_final_eps,
+            t.max_grad_norm,
+            t.drop_last_transition,
+            t.compile_update,
+        )
+        opt = m.policy.optimizer
+        group = opt.param_groups[0]
+        assert type(opt) is th.optim.RMSprop
+        assert (group["alpha"], group["eps"]) == (t.rmsprop_alpha, t.rmsprop_eps)
+        # Training runs the compiled hand-written update (built here, compiled at first use).
+        engine = m._hand_written_engine()
+        assert engine is not None and engine.compile_requested
+
+
+def test_make_model_takes_the_optimizer_settings_from_the_config():
+    cfg = RunConfig(train=TrainConfig(rmsprop_alpha=0.8, rmsprop_eps=1e-5, buffer_size=1000))
+    group = make_model(cfg, StubTruckEnv("agent2")).policy.optimizer.param_groups[0]
+    assert (group["alpha"], group["eps"]) == (0.8, 1e-5)
