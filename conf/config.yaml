@@ -7,6 +7,8 @@ defaults:
   - agent: agent2
   - net: cnn
   - env: highway
+  # Uniform replay (the paper) or prioritized (replay=per, docs/training.md).
+  - replay: uniform
   # The paper's run length for this agent/net pair (3M steps for Agent2-FCNN).
   - optional agent_net: ${agent}_${net}
   - experiment: null

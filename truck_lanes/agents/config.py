@@ -16,6 +16,7 @@ from typing import Any
 AGENTS = ("agent1", "agent2")
 NETS = ("fcnn", "cnn")
 SCENARIOS = ("highway", "overtake")
+REPLAYS = ("uniform", "per")
 
 
 def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
@@ -139,6 +140,37 @@ class TrainConfig:
 
 
 @dataclass
+class ReplayConfig:
+    """Which replay memory: the paper's uniform one, or prioritized (docs/training.md).
+
+    The PER defaults are Schaul et al.'s for proportional prioritisation (ICLR 2016,
+    https://arxiv.org/abs/1511.05952); ``conf/replay/per.yaml`` repeats them with sources.
+    """
+
+    name: str = "uniform"
+    """"uniform" (the paper) or "per" (proportional prioritized experience replay)."""
+    alpha: float = 0.6
+    """PER priority exponent α in (0, 1] (Schaul et al. 2016, Table 3, proportional)."""
+    beta0: float = 0.4
+    """PER importance-sampling exponent at step 0, in [0, 1] (Schaul et al. 2016, Table 3)."""
+    beta_steps: int = 2_000_000
+    """Env steps over which β grows linearly from beta0 to 1 (absolute, like
+    train.exploration_steps); the paper's 2M-step run, as Schaul et al. reach 1 at the end."""
+    eps: float = 1e-6
+    """ε > 0 in p = |δ| + ε (Schaul et al. 2016, Sect. 3.3: "a small positive constant";
+    1e-6 as in OpenAI Baselines' DQN)."""
+
+    def __post_init__(self) -> None:
+        _allowed("replay.name", self.name, REPLAYS)
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"replay.alpha={self.alpha!r} must be in (0, 1]")
+        if not 0.0 <= self.beta0 <= 1.0:
+            raise ValueError(f"replay.beta0={self.beta0!r} must be in [0, 1]")
+        _positive("replay.beta_steps", self.beta_steps)
+        _positive("replay.eps", self.eps)
+
+
+@dataclass
 class EvalConfig:
     """Periodic greedy evaluation (SPEC §6)."""
 
@@ -169,6 +201,7 @@ class RunConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
     resume: bool = False

@@ -26,6 +26,8 @@ the greedy action for the next step. Save and load go through SB3 (``DoubleDQN.l
 
 from __future__ import annotations
 
+import io
+import pathlib
 from typing import Any, ClassVar
 
 import numpy as np
@@ -48,6 +50,7 @@ from truck_lanes.agents.manual import (
     bind_rmsprop_state,
     rmsprop_step,
 )
+from truck_lanes.agents.per import PrioritizedReplayBuffer
 
 RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
 """Keras-era RMSProp (ρ = 0.9, ε = 1e-7) in torch's parametrisation, see the module doc."""
@@ -183,11 +186,14 @@ class DoubleDQN(DQN):
             raise ValueError(f"exploration_steps={exploration_steps}: must be > 0")
         self.drop_last_transition = drop_last_transition
         if replay_buffer_class is None or issubclass(replay_buffer_class, PaperReplayBuffer):
-            replay_buffer_class = PaperReplayBuffer
+            replay_buffer_class = replay_buffer_class or PaperReplayBuffer
             replay_buffer_kwargs = {
                 "drop_last_transition": drop_last_transition,
                 **(replay_buffer_kwargs or {}),
             }
+            if issubclass(replay_buffer_class, PrioritizedReplayBuffer):
+                # train() reports |δ| through update_priorities; the buffer insists on it.
+                replay_buffer_kwargs["reports_td_errors"] = True
         super().__init__(
             policy=policy,
             env=env,  # type: ignore[arg-type]
@@ -272,6 +278,26 @@ class DoubleDQN(DQN):
             self.update_target()
         self.exploration_rate = self.epsilon_at(self.num_timesteps)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
+        if isinstance(self.replay_buffer, PrioritizedReplayBuffer):
+            self._per_on_step(self.replay_buffer)
+
+    def _per_on_step(self, buffer: PrioritizedReplayBuffer) -> None:
+        """β follows ``num_timesteps``, like ε; log β, the max priority and the mean IS weight."""
+        buffer.set_timesteps(self.num_timesteps)
+        self.logger.record("train/per_beta", buffer.beta)
+        self.logger.record("train/per_max_priority", buffer.max_priority)
+        mean_weight = buffer.last_mean_weight
+        if mean_weight == mean_weight:  # not NaN: a batch was sampled since the last read
+            self.logger.record_mean("train/per_mean_is_weight", mean_weight)
+            buffer.last_mean_weight = float("nan")
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
+    ) -> None:
+        """SB3's ``load_replay_buffer``; a prioritized buffer's β follows this model's steps."""
+        super().load_replay_buffer(path, truncate_last_traj=truncate_last_traj)
+        if isinstance(self.replay_buffer, PrioritizedReplayBuffer):
+            self.replay_buffer.set_timesteps(self.num_timesteps)
 
     @th.no_grad()
     def update_target(self) -> None:

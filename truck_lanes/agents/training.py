@@ -31,6 +31,7 @@ from truck_lanes.agents.callbacks import (
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.dqn import DoubleDQN
 from truck_lanes.agents.networks import net_policy_kwargs
+from truck_lanes.agents.per import PrioritizedReplayBuffer
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,13 @@ def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
         "eps": t.rmsprop_eps,
         "foreach": True,
     }
+    replay: dict[str, Any] = {}
+    if cfg.replay.name == "per":
+        r = cfg.replay
+        replay["replay_buffer_class"] = PrioritizedReplayBuffer
+        replay["replay_buffer_kwargs"] = dict(
+            alpha=r.alpha, beta0=r.beta0, beta_steps=r.beta_steps, eps=r.eps
+        )
     return DoubleDQN(
         policy="MlpPolicy",
         env=env,
@@ -99,6 +107,7 @@ def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:
         seed=cfg.seed,
         device=cfg.device,
         verbose=cfg.verbose,
+        **replay,
     )
 
 
