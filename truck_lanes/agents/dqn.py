@@ -446,6 +446,9 @@ class DoubleDQN(DQN):
         """Do ``gradient_steps`` Double DQN updates on uniform mini-batches."""
         self._update_learning_rate(self.policy.optimizer)
         buffer = self.replay_buffer
+        if isinstance(buffer, PrioritizedReplayBuffer):
+            self._train_prioritized(buffer, gradient_steps, batch_size)
+            return
         sample = (
             buffer.sample_tensors
             if isinstance(buffer, PaperReplayBuffer)
@@ -490,6 +493,37 @@ class DoubleDQN(DQN):
             if self.max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
             optimizer.step()
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", loss.item())
+
+    def _train_prioritized(
+        self, buffer: PrioritizedReplayBuffer, gradient_steps: int, batch_size: int
+    ) -> None:
+        """PER updates (autograd): IS-weighted Huber loss, then |δ| back to the buffer.
+
+        Interim hook of issue 12 until the update engines take per-sample weights.
+        """
+        optimizer = self.policy.optimizer
+        loss = th.zeros(())
+        for _ in range(gradient_steps):
+            data = buffer.sample(batch_size)
+            q = self._online(data.observations)
+            with th.no_grad():
+                next_q_online = self._online(data.next_observations)
+                next_q_target = self._target(data.next_observations)
+            target = self.double_q_target(
+                data.rewards, data.dones, self.gamma, next_q_online, next_q_target
+            )
+            q_taken = q.gather(1, data.actions)
+            huber = F.smooth_l1_loss(q_taken, target, beta=1.0, reduction="none").squeeze(1)
+            loss = (data.weights * huber).mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            optimizer.step()
+            buffer.update_priorities(data.indices, (q_taken - target).detach().abs().squeeze(1))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", loss.item())
