@@ -112,6 +112,56 @@ def _tree_find(
     return out
 
 
+@numba.njit(cache=True)
+def _sample_kernel(
+    sum_tree: np.ndarray,
+    min_tree: np.ndarray,
+    leaf0: int,
+    upper: int,
+    u: np.ndarray,
+    beta: float,
+) -> tuple[np.ndarray, np.ndarray, float]:  # pragma: no cover (compiled)
+    # Stratified: target k is uniform in the k-th of B equal segments of the total.
+    b = u.shape[0]
+    seg = sum_tree[1] / b
+    targets = (np.arange(b) + u) * seg
+    idx = np.minimum(_tree_find(sum_tree, leaf0, targets), upper - 1)
+    weights = np.empty(b, dtype=np.float32)
+    # w_i / max_j w_j = (N·P(i))^(−β) / (N·P_min)^(−β) = (p_i^α / p_min^α)^(−β).
+    p_min = min_tree[1]
+    total_w = 0.0
+    for k in range(b):
+        w = (sum_tree[leaf0 + idx[k]] / p_min) ** (-beta)
+        weights[k] = w
+        total_w += w
+    return idx, weights, total_w / b
+
+
+@numba.njit(cache=True)
+def _update_kernel(
+    sum_tree: np.ndarray,
+    min_tree: np.ndarray,
+    leaf0: int,
+    capacity: int,
+    idx: np.ndarray,
+    td_abs: np.ndarray,
+    eps: float,
+    alpha: float,
+) -> float:  # pragma: no cover (compiled)
+    # Returns the largest new p, or -1 (bad index) / -2 (bad |δ|) before touching the trees.
+    p_max = 0.0
+    for k in range(idx.shape[0]):
+        if idx[k] < 0 or idx[k] >= capacity:
+            return -1.0
+        d = td_abs[k]
+        if not (d >= 0.0 and d < np.inf):
+            return -2.0
+        p_max = max(p_max, d + eps)
+    values = (td_abs + eps) ** alpha
+    _tree_set(sum_tree, min_tree, leaf0, idx, values)
+    return p_max
+
+
 class SumMinTree:
     """A sum tree and a min tree over ``capacity`` leaves (values ``p^α``).
 
@@ -294,15 +344,12 @@ class PrioritizedReplayBuffer(PaperReplayBuffer):
         if upper == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         tree = self.tree
-        total = tree.total
         u = th.rand(batch_size, dtype=th.float64).numpy()
-        targets = (np.arange(batch_size) + u) * (total / batch_size)
-        idx = np.minimum(tree.find(targets), upper - 1)
-        p_alpha = tree.leaves(idx)
-        # w_i / max_j w_j = (N·P(i))^(−β) / (N·P_min)^(−β) = (p_i^α / p_min^α)^(−β).
-        weights = (p_alpha / tree.min_value) ** (-self.beta)
-        self.last_mean_weight = float(weights.mean())
-        return th.from_numpy(idx), th.from_numpy(weights.astype(np.float32))
+        idx, weights, mean_weight = _sample_kernel(
+            tree.sum, tree.min, tree.leaf0, upper, u, self.beta
+        )
+        self.last_mean_weight = mean_weight
+        return th.from_numpy(idx), th.from_numpy(weights)
 
     def sample(  # type: ignore[override]
         self, batch_size: int, env: VecNormalize | None = None
@@ -343,14 +390,20 @@ class PrioritizedReplayBuffer(PaperReplayBuffer):
         Raises:
             ValueError: shapes differ, or an error is negative or not finite.
         """
-        idx = th.as_tensor(indices).detach().cpu().numpy().astype(np.int64, copy=False)
+        if isinstance(indices, th.Tensor):
+            indices = indices.detach().cpu().numpy()
         if isinstance(td_abs, th.Tensor):
             td_abs = td_abs.detach().cpu().numpy()
-        td = np.asarray(td_abs, dtype=np.float64).reshape(-1)
-        if td.shape != idx.reshape(-1).shape:
+        idx = np.ascontiguousarray(indices, dtype=np.int64).reshape(-1)
+        td = np.ascontiguousarray(td_abs, dtype=np.float64).reshape(-1)
+        if td.shape != idx.shape:
             raise ValueError(f"update_priorities: {idx.shape} indices but {td.shape} TD errors")
-        if not np.isfinite(td).all() or (td < 0).any():
+        tree = self.tree
+        p_max = _update_kernel(
+            tree.sum, tree.min, tree.leaf0, tree.capacity, idx, td, self.eps, self.alpha
+        )
+        if p_max == -1.0:
+            raise IndexError(f"update_priorities: a slot index is outside [0, {tree.capacity})")
+        if p_max == -2.0:
             raise ValueError("update_priorities: |δ| must be finite and >= 0")
-        p = td + self.eps
-        self.max_priority = max(self.max_priority, float(p.max(initial=0.0)))
-        self.tree.set(idx.reshape(-1), p**self.alpha)
+        self.max_priority = max(self.max_priority, p_max)
