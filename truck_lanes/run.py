@@ -2,7 +2,8 @@
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
 hyperparameters (SPEC §7). Config groups (``conf/``): ``agent`` (agent1, agent2), ``net``
-(fcnn, cnn), ``env`` (highway, overtake) and ``experiment`` (e.g. ``smoke``, a tiny run).
+(fcnn, cnn), ``env`` (highway, overtake), ``replay`` (uniform, per; docs/training.md) and
+``experiment`` (e.g. ``smoke``, a tiny run).
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
 

@@ -7,12 +7,14 @@ from truck_lanes.agents.buffers import PaperReplayBuffer
 from truck_lanes.agents.callbacks import PaperEvalCallback, ProgressCallback
 from truck_lanes.agents.dqn import DoubleDQN
 from truck_lanes.agents.networks import VehicleConvExtractor, net_policy_kwargs
+from truck_lanes.agents.per import PrioritizedReplayBuffer
 from truck_lanes.agents.policy import SB3Policy, load_policy
 
 __all__ = [
     "DoubleDQN",
     "PaperEvalCallback",
     "PaperReplayBuffer",
+    "PrioritizedReplayBuffer",
     "ProgressCallback",
     "SB3Policy",
     "VehicleConvExtractor",
