@@ -8,7 +8,7 @@ Usage (from the repository root)::
 The PER runs come from the ``per`` experiment (``conf/experiment/per.yaml``)::
 
     python -m truck_lanes.run -m experiment=per hydra/launcher=local
-    python experiments/collect_run.py multirun/per results/runs_per
+    python experiments/collect_run.py multirun_per results/runs_per
 
 and the uniform runs of the same seeds from the main grid (``results/runs``). Both roots use
 the contract layout ``<env>/agent2-cnn/seed<k>/``; each run's ``.hydra/config.yaml`` says

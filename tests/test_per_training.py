@@ -58,6 +58,11 @@ def test_replay_group_defaults_to_uniform_and_per_has_schauls_defaults():
     assert run.train.total_timesteps == 2_000_000
     with pytest.raises(ValueError, match=r"replay\.alpha"):
         compose_run("replay=per", "replay.alpha=1.5")
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        hy = compose("config", overrides=["experiment=per"], return_hydra_config=True).hydra
+    # Outside aggregate.py's default roots, whose run key has no replay (see per.yaml).
+    assert hy.sweep.dir == "multirun_per"
+    assert dict(hy.sweeper.params) == {"env": "highway,overtake", "seed": "0,1,2"}
 
 
 def per_smoke_cfg(total: int = 2000) -> RunConfig:

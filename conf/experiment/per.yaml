@@ -5,11 +5,13 @@
 # grid runs of the same seeds:
 #
 #   python -m truck_lanes.run -m experiment=per hydra/launcher=local
-#   python experiments/collect_run.py multirun/per results/runs_per
+#   python experiments/collect_run.py multirun_per results/runs_per
 #   python experiments/per_comparison.py      # results/per/: figures and table
 #
-# Runs land in multirun/per/<env>/agent2-cnn/seed<k>/. They are kept out of results/runs, whose
-# layout has no replay level: results/runs_per/<env>/agent2-cnn/seed<k>/ holds them.
+# Runs land in multirun_per/<env>/agent2-cnn/seed<k>/, outside the folders that
+# experiments/aggregate.py searches by default (results/runs, multirun, outputs): its run key
+# (env, agent, net, seed) has no replay, so a PER run there would pass for a grid run. For the
+# same reason they are collected into results/runs_per/<env>/agent2-cnn/seed<k>/.
 defaults:
   - override /agent: agent2
   - override /net: cnn
@@ -20,6 +22,8 @@ resume: true
 
 hydra:
   mode: MULTIRUN
+  sweep:
+    dir: multirun_per
   sweeper:
     params:
       env: highway,overtake
