@@ -28,9 +28,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.logger import configure
 
 import truck_lanes  # noqa: F401
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+from truck_lanes.agents.manual import ManualQNet
 
 
 def per_call_us(fn: Callable[[], Any], reps: int) -> float:
@@ -50,12 +52,13 @@ def profile(net: str, reps: int) -> dict[str, float]:
         learning_starts=3000,
         buffer_size=50_000,
         seed=0,
+        compile_update=False,
     )
     model.learn(3000)  # fills the buffer with random-action transitions, no update yet
     batch = model.replay_buffer.sample_tensors(32)  # type: ignore[union-attr]
     obs, _, next_obs, _, _ = batch
-    m_on, m_tg = model._m_online, model._m_target
-    assert m_on is not None and m_tg is not None
+    m_on, m_tg = model._m_online, ManualQNet(model.q_net_target)
+    assert m_on is not None
     auto = DoubleDQN(
         env=gym.make("TruckHighway-v0", agent="agent2"),
         manual_grad=False,
@@ -65,7 +68,7 @@ def profile(net: str, reps: int) -> dict[str, float]:
     )
 
     def autograd_update() -> None:
-        loss = auto._loss(batch)
+        loss, _ = auto._loss(batch)
         auto.policy.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         auto.policy.optimizer.step()
@@ -88,7 +91,9 @@ def profile(net: str, reps: int) -> dict[str, float]:
             ),
             "target_forward": per_call_us(lambda: m_tg.q_values(next_obs), reps),
         }
-    out["update_manual"] = per_call_us(lambda: model._manual_update(batch), reps)
+    # train(1, 32) of the uncompiled hand-written engine: sampling included.
+    model.set_logger(configure(None, []))
+    out["update_manual"] = per_call_us(lambda: model.train(1, 32), reps)
     out["update_autograd"] = per_call_us(autograd_update, reps)
     out["greedy_action"] = per_call_us(lambda: model.greedy_actions(one_obs), reps)
     out["env_step"] = per_call_us(env_step, reps)

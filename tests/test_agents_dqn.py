@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from torch.nn import functional as F
 
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
@@ -10,8 +11,10 @@ from .stub_env import StubTruckEnv
 
 
 def make(net="cnn", **kw) -> DoubleDQN:
+    """A model on the hand-written engine, uncompiled (the same function training compiles)."""
     kw.setdefault("buffer_size", 5000)
     kw.setdefault("seed", 0)
+    kw.setdefault("compile_update", False)
     return DoubleDQN(env=StubTruckEnv("agent2"), policy_kwargs=net_policy_kwargs(net), **kw)
 
 
@@ -28,7 +31,7 @@ def test_double_q_target_hand_computed():
 
 
 @pytest.mark.parametrize("net", ["cnn", "fcnn"])
-def test_loss_is_huber_on_double_q_targets_fused_or_not(net):
+def test_loss_is_huber_on_double_q_targets_with_or_without_cat_forward(net):
     m = make(net, learning_starts=100)
     m.learn(300)
     th.manual_seed(5)
@@ -41,16 +44,22 @@ def test_loss_is_huber_on_double_q_targets_fused_or_not(net):
     td = (q - y).detach()
     expected = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5).mean()
     grads = []
-    for fuse in (True, False):
-        m._fuse = fuse
-        loss = m._loss(batch)
+    for cat in (True, False):
+        m._cat_next_obs = cat
+        loss, td_abs = m._loss(batch)
         th.testing.assert_close(loss, expected)
+        th.testing.assert_close(td_abs, td.abs().view(-1))
         m.policy.optimizer.zero_grad()
         loss.backward()
         grads.append([p.grad.clone() for p in m.q_net.parameters()])
     for g1, g2 in zip(*grads, strict=True):
         th.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-7)
     th.testing.assert_close(F.smooth_l1_loss(q, y, beta=1.0), expected)
+    # Weighted per sample (prioritized replay): mean_i w_i·Huber(δ_i).
+    w = th.linspace(0.1, 1.0, 32)
+    loss, _ = m._loss(batch, w)
+    huber = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5).view(-1)
+    th.testing.assert_close(loss, (w * huber).mean())
 
 
 def test_train_step_is_one_plain_rmsprop_step_without_clipping():
@@ -71,7 +80,7 @@ def test_train_step_is_one_plain_rmsprop_step_without_clipping():
     v_before = [opt.state[p]["square_avg"].clone() for p in m.q_net.parameters()]
     rng = th.get_rng_state()
     batch = m.replay_buffer.sample_tensors(32)
-    loss = m._loss(batch)
+    loss, _ = m._loss(batch)
     grads = th.autograd.grad(loss, list(m.q_net.parameters()))
     th.set_rng_state(rng)
     m.train(gradient_steps=1, batch_size=32)
@@ -139,3 +148,30 @@ def test_save_load_round_trip_gives_same_actions(tmp_path):
         m.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True
     ):
         assert th.equal(p, q)
+
+
+@pytest.mark.parametrize(
+    "engine", ["autograd", "hand-written", "hand-written, compile_update=True (compiler stubbed)"]
+)
+def test_n_updates_counts_every_gradient_step(engine, monkeypatch):
+    if engine == "autograd":
+        m = make(learning_starts=100, manual_grad=False)
+    elif engine == "hand-written":
+        m = make(learning_starts=100)
+    else:  # the path of real runs, without the wait for a compile
+        monkeypatch.setattr(th, "compile", lambda fn, **kwargs: fn)
+        m = make(learning_starts=100, compile_update=True)
+    m.learn(300)  # updates after steps 101…300
+    assert m._n_updates == 200
+    assert m.logger.name_to_value["train/n_updates"] == 200
+    m.train(gradient_steps=3, batch_size=32)
+    assert m._n_updates == 203
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"n_steps": 3}, {"n_steps": 0}, {"replay_buffer_class": NStepReplayBuffer}],
+)
+def test_n_step_returns_are_rejected(kwargs):
+    with pytest.raises(ValueError, match=r"n_steps=.*1-step updates only"):
+        make(**kwargs)

@@ -1,6 +1,8 @@
 import copy
+import functools
 import os
 import shutil
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -8,12 +10,19 @@ import torch as th
 from stable_baselines3.common.logger import configure
 
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
-from truck_lanes.agents.manual import FusedUpdate, ManualQNet
+from truck_lanes.agents.buffers import PaperReplayBuffer
+from truck_lanes.agents.manual import ManualQNet
 
 from .stub_env import StubTruckEnv
 
 
 def trained(net: str, manual: bool | None = None) -> DoubleDQN:
+    """A model past 200 updates of the hand-written engine, uncompiled (or autograd)."""
+    return copy.deepcopy(_trained(net, manual))
+
+
+@functools.cache
+def _trained(net: str, manual: bool | None) -> DoubleDQN:
     m = DoubleDQN(
         env=StubTruckEnv("agent2"),
         policy_kwargs=net_policy_kwargs(net),
@@ -21,9 +30,81 @@ def trained(net: str, manual: bool | None = None) -> DoubleDQN:
         learning_starts=100,
         seed=0,
         manual_grad=manual,
+        compile_update=False,
     )
     m.learn(300)
     return m
+
+
+def autograd_copy(m: DoubleDQN) -> DoubleDQN:
+    """The same model and state on the reference engine (SB3's autograd)."""
+    auto = copy.deepcopy(m)
+    auto._m_online = auto._update_engine = None
+    return auto
+
+
+HAS_CXX = bool(shutil.which(os.environ.get("CXX", "g++")) or shutil.which("c++"))
+needs_cxx = pytest.mark.skipif(
+    not HAS_CXX,
+    reason="torch.compile needs a C++ compiler (without one, the fallback test applies)",
+)
+
+
+class WeightedSamples(NamedTuple):
+    """SB3's ReplayBufferSamples plus what a prioritized buffer adds."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    weights: th.Tensor
+    indices: np.ndarray
+
+
+class WeightedBuffer(PaperReplayBuffer):
+    """A stand-in for prioritized replay: uniform draws, given weights, updates recorded."""
+
+    weight_of: staticmethod = staticmethod(lambda idx: th.ones(len(idx)))
+    """(B,) int64 rows → (B,) importance-sampling weights."""
+
+    def sample(self, batch_size, env=None):
+        idx = self.sample_indices(batch_size)  # the draws of uniform sampling
+        rows = [t.index_select(0, idx) for t in self.storage()]
+        return WeightedSamples(*rows, weights=self.weight_of(idx), indices=idx.numpy())
+
+    def update_priorities(self, indices, td_abs):
+        self.priority_updates.append((np.array(indices), th.as_tensor(td_abs).clone()))
+
+
+def with_weights(m: DoubleDQN, weight_of=None) -> DoubleDQN:
+    """A copy of ``m`` whose replay samples carry weights (default: all ones)."""
+    w = copy.deepcopy(m)
+    w.replay_buffer.__class__ = WeightedBuffer
+    w.replay_buffer.priority_updates = []
+    if weight_of is not None:
+        w.replay_buffer.weight_of = staticmethod(weight_of)
+    return w
+
+
+def hand_weights(idx: th.Tensor) -> th.Tensor:
+    return 0.25 + (idx % 7).float() / 4.0  # 0.25 … 1.75, uneven across the batch
+
+
+def _same_state(a: DoubleDQN, b: DoubleDQN) -> None:
+    for p, q in zip(a.q_net.parameters(), b.q_net.parameters(), strict=True):
+        th.testing.assert_close(p, q, rtol=1e-5, atol=1e-7)
+        s1, s2 = a.policy.optimizer.state[p], b.policy.optimizer.state[q]
+        th.testing.assert_close(s1["square_avg"], s2["square_avg"], rtol=1e-5, atol=1e-10)
+        assert float(s1["step"]) == float(s2["step"])
+
+
+def _train_both(a: DoubleDQN, b: DoubleDQN, n: int) -> None:
+    for _ in range(n):
+        rng = th.get_rng_state()
+        a.train(1, 32)
+        th.set_rng_state(rng)
+        b.train(1, 32)
 
 
 @pytest.mark.parametrize("net", ["cnn", "fcnn"])
@@ -47,13 +128,9 @@ def test_manual_gradients_equal_autograd(net):
 def test_manual_update_equals_autograd_update(net):
     m = trained(net)
     assert m._m_online is not None
-    auto = copy.deepcopy(m)
-    auto._m_online = None  # the autograd path, from the same state
-    for _ in range(5):
-        rng = th.get_rng_state()
-        m.train(1, 32)
-        th.set_rng_state(rng)
-        auto.train(1, 32)
+    auto = autograd_copy(m)
+    _train_both(m, auto, 5)
+    assert m._update_engine is not None and auto._hand_written_engine() is None
     for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
         th.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
     for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
@@ -80,65 +157,35 @@ def test_manual_path_survives_save_load_and_keeps_training(tmp_path):
     )
 
 
-def _same_state(a: DoubleDQN, b: DoubleDQN) -> None:
-    for p, q in zip(a.q_net.parameters(), b.q_net.parameters(), strict=True):
-        th.testing.assert_close(p, q, rtol=1e-5, atol=1e-7)
-        s1, s2 = a.policy.optimizer.state[p], b.policy.optimizer.state[q]
-        th.testing.assert_close(s1["square_avg"], s2["square_avg"], rtol=1e-5, atol=1e-10)
-        assert float(s1["step"]) == float(s2["step"])
-
-
-def _train_both(a: DoubleDQN, b: DoubleDQN, n: int) -> None:
-    for _ in range(n):
-        rng = th.get_rng_state()
-        a.train(1, 32)
-        th.set_rng_state(rng)
-        b.train(1, 32)
-
-
-def _fused_copy(m: DoubleDQN, *, compile: bool, max_grad_norm: float | None = None) -> DoubleDQN:
+def _engine_copy(m: DoubleDQN, *, compile: bool) -> DoubleDQN:
+    """The same model and state on the hand-written engine, compiled or not."""
     f = copy.deepcopy(m)
-    f.compile_update = True
-    f.max_grad_norm = max_grad_norm
-    if not compile:
-        group = f.policy.optimizer.param_groups[0]
-        assert f._m_online is not None
-        f._fused = FusedUpdate(
-            f._m_online.spec,
-            [tuple(p.shape) for p in f.q_net.parameters()],
-            gamma=f.gamma,
-            alpha=group["alpha"],
-            eps=group["eps"],
-            max_grad_norm=max_grad_norm,
-            compile=False,
-        )
+    f.compile_update = compile
     return f
 
 
 @pytest.mark.parametrize(("net", "max_grad_norm"), [("cnn", None), ("fcnn", None), ("cnn", 0.01)])
-def test_fused_update_equals_manual_update(net, max_grad_norm):
+def test_hand_written_update_equals_autograd_update(net, max_grad_norm):
     m = trained(net)
     m.max_grad_norm = max_grad_norm
-    f = _fused_copy(m, compile=False, max_grad_norm=max_grad_norm)
+    auto = autograd_copy(m)
+    f = _engine_copy(m, compile=False)
     before = [p.detach().clone() for p in f.q_net.parameters()]
-    _train_both(m, f, 5)
-    assert f._fused is not None and not f._fused.compiled
-    _same_state(m, f)
+    _train_both(auto, f, 5)
+    assert f._update_engine is not None and not f._update_engine.compiled
+    _same_state(auto, f)
     assert all(not th.equal(p, q) for p, q in zip(before, f.q_net.parameters(), strict=True))
     assert f.logger.name_to_value["train/loss"] == pytest.approx(
-        m.logger.name_to_value["train/loss"], rel=1e-5
+        auto.logger.name_to_value["train/loss"], rel=1e-5
     )
 
 
-@pytest.mark.skipif(
-    not (shutil.which(os.environ.get("CXX", "g++")) or shutil.which("c++")),
-    reason="torch.compile needs a C++ compiler (without one, the fallback test applies)",
-)
-def test_compiled_update_equals_manual_update_and_survives_save_load(tmp_path):
-    m = trained("cnn")
-    c = _fused_copy(m, compile=True)
+@needs_cxx
+def test_compiled_update_equals_autograd_update_and_survives_save_load(tmp_path):
+    t = trained("cnn")
+    m, c = autograd_copy(t), _engine_copy(t, compile=True)
     _train_both(m, c, 4)
-    assert c._fused is not None and c._fused.compiled  # it really ran compiled
+    assert c._update_engine is not None and c._update_engine.compiled  # it really ran compiled
     _same_state(m, c)
     c.save(tmp_path / "c.zip")
     loaded = DoubleDQN.load(tmp_path / "c.zip", env=StubTruckEnv("agent2"))
@@ -146,39 +193,36 @@ def test_compiled_update_equals_manual_update_and_survives_save_load(tmp_path):
     loaded.replay_buffer = c.replay_buffer
     loaded.set_logger(configure(None, []))
     _train_both(m, loaded, 2)
-    assert loaded._fused is not None and loaded._fused.compiled
+    assert loaded._update_engine is not None and loaded._update_engine.compiled
     _same_state(m, loaded)
 
 
-def test_a_failing_compiler_falls_back_to_the_same_update(caplog):
+def test_a_failing_compiler_falls_back_to_the_same_update(caplog, monkeypatch):
     m = trained("cnn")
-    f = _fused_copy(m, compile=False)
-    assert f._fused is not None
+    auto = autograd_copy(m)
 
     def broken(*args, **kwargs):
         raise RuntimeError("no C++ compiler\nmore detail")
 
-    f._fused._fn = broken
-    f._fused.compiled = True
+    monkeypatch.setattr(th, "compile", lambda fn, **kwargs: broken)
+    f = _engine_copy(m, compile=True)
     with caplog.at_level("WARNING"):
-        _train_both(m, f, 3)
+        _train_both(auto, f, 3)
     assert "torch.compile of the DQN update failed (RuntimeError: no C++ compiler)" in caplog.text
-    assert not f._fused.compiled
-    _same_state(m, f)
+    assert caplog.text.count("torch.compile of the DQN update failed") == 1  # once, not per step
+    assert f._update_engine is not None and not f._update_engine.compiled
+    _same_state(auto, f)
 
 
-@pytest.mark.parametrize("compile_update", [False, True])
-def test_a_deep_copied_model_still_learns(compile_update):
+def test_a_deep_copied_model_still_learns():
     # copy.deepcopy splits the parameters from the flat tensor the updates write to.
     m = trained("cnn")
     c = copy.deepcopy(m)
-    c.compile_update = compile_update
-    if compile_update:
-        c = _fused_copy(c, compile=False)
+    auto = autograd_copy(m)
     before = [p.detach().clone() for p in c.q_net.parameters()]
-    _train_both(m, c, 3)
+    _train_both(auto, c, 3)
     assert all(not th.equal(p, q) for p, q in zip(before, c.q_net.parameters(), strict=True))
-    _same_state(m, c)
+    _same_state(auto, c)
 
 
 def test_policy_mode_switch_is_skipped_only_when_already_there():
@@ -193,8 +237,7 @@ def test_policy_mode_switch_is_skipped_only_when_already_there():
 
 
 def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires():
-    m = trained("cnn")
-    f = _fused_copy(m, compile=False)
+    f = trained("cnn")
     rng = np.random.default_rng(1)
     f.exploration_rate = 0.0
     for _ in range(5):
@@ -213,3 +256,88 @@ def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires():
     # A new observation (a new env step) does not reuse it either.
     f._last_obs = f._last_obs.copy()
     np.testing.assert_array_equal(f._sample_action(0)[0], f.greedy_actions(f._last_obs))
+
+
+# ----------------------------------------------------------------- weighted replay (PER)
+
+
+@pytest.mark.parametrize("engine", ["autograd", "hand-written"])
+def test_weights_of_one_give_exactly_the_uniform_update(engine):
+    m = trained("cnn")
+    if engine == "autograd":
+        m = autograd_copy(m)
+    w = with_weights(m)
+    _train_both(m, w, 5)
+    for p, q in zip(m.q_net.parameters(), w.q_net.parameters(), strict=True):
+        assert th.equal(p, q)
+        s1, s2 = m.policy.optimizer.state[p], w.policy.optimizer.state[q]
+        assert th.equal(s1["square_avg"], s2["square_avg"])
+    assert w.logger.name_to_value["train/loss"] == pytest.approx(
+        m.logger.name_to_value["train/loss"], rel=1e-6
+    )
+    assert len(w.replay_buffer.priority_updates) == 5
+
+
+def _weighted_engines_agree(compile: bool) -> None:
+    m = trained("cnn")
+    auto = with_weights(autograd_copy(m), hand_weights)
+    hand = with_weights(_engine_copy(m, compile=compile), hand_weights)
+    uniform = autograd_copy(m)
+    for _ in range(4):
+        rng = th.get_rng_state()
+        auto.train(1, 32)
+        th.set_rng_state(rng)
+        hand.train(1, 32)
+        th.set_rng_state(rng)
+        uniform.train(1, 32)
+    assert hand._update_engine is not None and hand._update_engine.compiled == compile
+    _same_state(auto, hand)
+    assert hand.logger.name_to_value["train/loss"] == pytest.approx(
+        auto.logger.name_to_value["train/loss"], rel=1e-5
+    )
+    for (i1, d1), (i2, d2) in zip(
+        auto.replay_buffer.priority_updates, hand.replay_buffer.priority_updates, strict=True
+    ):
+        np.testing.assert_array_equal(i1, i2)
+        th.testing.assert_close(d1, d2, rtol=1e-5, atol=1e-6)
+    # The weights change the update: it is not the uniform one.
+    assert not all(
+        th.allclose(p, q, rtol=1e-6, atol=0)
+        for p, q in zip(auto.q_net.parameters(), uniform.q_net.parameters(), strict=True)
+    )
+
+
+def test_a_weighted_loss_gives_the_same_update_in_both_engines():
+    _weighted_engines_agree(compile=False)
+
+
+@needs_cxx
+def test_a_weighted_loss_gives_the_same_update_compiled():
+    _weighted_engines_agree(compile=True)
+
+
+@pytest.mark.parametrize("engine", ["autograd", "hand-written"])
+def test_td_errors_handed_to_the_buffer_are_the_hand_computed_ones(engine):
+    m = trained("cnn")
+    w = with_weights(autograd_copy(m) if engine == "autograd" else m, hand_weights)
+    buf = w.replay_buffer
+    th.manual_seed(3)
+    idx = buf.sample_indices(32)
+    buf.rewards[idx[:8].numpy(), 0] += 3.0  # errors beyond 1: both branches of the Huber loss
+    obs, act, nxt, done, rew = (t.index_select(0, idx) for t in buf.storage())
+    with th.no_grad():
+        a_star = w.q_net(nxt).argmax(1, keepdim=True)
+        y = rew + 0.99 * (1 - done) * w.q_net_target(nxt).gather(1, a_star)
+        td = w.q_net(obs).gather(1, act) - y
+    weights = hand_weights(idx).view(-1, 1)
+    huber = th.where(td.abs() <= 1, 0.5 * td**2, td.abs() - 0.5)
+    th.manual_seed(3)
+    w.train(1, 32)
+    (indices, td_abs) = buf.priority_updates[-1]
+    np.testing.assert_array_equal(indices, idx.numpy())
+    assert td_abs.shape == (32,) and not td_abs.requires_grad
+    th.testing.assert_close(td_abs, td.abs().view(-1), rtol=1e-5, atol=1e-6)
+    assert td.abs().max() > 1 > td.abs().min()
+    assert w.logger.name_to_value["train/loss"] == pytest.approx(
+        float((weights * huber).mean()), rel=1e-5
+    )

@@ -32,12 +32,11 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy
-from torch.nn import functional as F
 
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
 from truck_lanes.agents.manual import (
@@ -46,7 +45,8 @@ from truck_lanes.agents.manual import (
     ManualQNet,
     UnsupportedNet,
     bind_rmsprop_state,
-    rmsprop_step,
+    double_q_target,
+    huber_loss,
 )
 
 RMSPROP_KWARGS: dict[str, Any] = {"alpha": 0.9, "eps": 1e-7, "foreach": True}
@@ -62,6 +62,11 @@ def flat_obs_shape(space: spaces.Space[Any]) -> tuple[int, ...]:
     """The shape of one observation of a Box space."""
     assert space.shape is not None
     return tuple(space.shape)
+
+
+def _samples_uniformly(buffer: ReplayBuffer | None) -> bool:
+    """The buffer is a PaperReplayBuffer with its own uniform sampling (not overridden)."""
+    return isinstance(buffer, PaperReplayBuffer) and type(buffer).sample is PaperReplayBuffer.sample
 
 
 def paper_policy_kwargs(policy_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -176,11 +181,19 @@ class DoubleDQN(DQN):
         device: th.device | str = "auto",
         fuse_next_forward: bool | None = None,
         manual_grad: bool | None = None,
-        compile_update: bool = False,
+        compile_update: bool = True,
         _init_setup_model: bool = True,
     ) -> None:
         if exploration_steps <= 0:
             raise ValueError(f"exploration_steps={exploration_steps}: must be > 0")
+        if n_steps != 1 or (
+            replay_buffer_class is not None and issubclass(replay_buffer_class, NStepReplayBuffer)
+        ):
+            raise ValueError(
+                f"n_steps={n_steps}, replay_buffer_class="
+                f"{getattr(replay_buffer_class, '__name__', None)}: DoubleDQN does 1-step "
+                "updates only (n_steps=1, the paper), without n-step replay buffers"
+            )
         self.drop_last_transition = drop_last_transition
         if replay_buffer_class is None or issubclass(replay_buffer_class, PaperReplayBuffer):
             replay_buffer_class = PaperReplayBuffer
@@ -230,21 +243,23 @@ class DoubleDQN(DQN):
     def _setup_model(self) -> None:
         super()._setup_model()
         n_params = sum(p.numel() for p in self.q_net.parameters())
-        fuse = self.fuse_next_forward
-        self._fuse = bool(n_params < FUSE_MAX_PARAMS) if fuse is None else bool(fuse)
+        cat = self.fuse_next_forward
+        self._cat_next_obs = bool(n_params < FUSE_MAX_PARAMS) if cat is None else bool(cat)
+        """The autograd engine's online forward goes over ``cat(s, s')`` (see FUSE_MAX_PARAMS)."""
         self._m_online: ManualQNet | None = None
-        self._m_target: ManualQNet | None = None
-        self._fused: FusedUpdate | None = None
+        self._update_engine: FusedUpdate | None = None
+        """The hand-written update, built at the first ``train()`` where it applies."""
         self._next_greedy: tuple[Any, np.ndarray, int] | None = None
         if getattr(self, "manual_grad", None) is not False:
             try:
                 self._m_online = ManualQNet(self.q_net)
-                self._m_target = ManualQNet(self.q_net_target)
-                self._flat = FlatParams(self._m_online.params)
-                self._flat_target = FlatParams(self._m_target.params)
+                ManualQNet(self.q_net_target)
             except UnsupportedNet:
                 if self.manual_grad:
                     raise
+            else:
+                self._flat = FlatParams(self._m_online.params)
+                self._flat_target = FlatParams(list(self.q_net_target.parameters()))
         self.exploration_rate = self.epsilon_at(self.num_timesteps)
 
     def _online(self, obs: th.Tensor) -> th.Tensor:
@@ -317,35 +332,45 @@ class DoubleDQN(DQN):
 
     # ----------------------------------------------------------------- learning
 
-    @staticmethod
-    def double_q_target(
-        rewards: th.Tensor,
-        dones: th.Tensor,
-        gamma: float,
-        next_q_online: th.Tensor,
-        next_q_target: th.Tensor,
-    ) -> th.Tensor:
-        """The Double DQN target (van Hasselt et al. 2016; paper Eq. 3).
+    double_q_target = staticmethod(double_q_target)
 
-        ``y = r + γ·(1 − done)·Q_target(s', argmax_a Q_online(s', a))``.
+    def _sample(self, batch_size: int) -> tuple[TensorBatch, th.Tensor | None, Any]:
+        """A mini-batch, its importance-sampling weights (B,) and its buffer indices.
 
-        Args:
-            rewards: (B, 1).
-            dones: (B, 1), 1 for terminal transitions.
-            gamma: discount γ.
-            next_q_online: (B, n_actions) online-net Q-values at s' (selects the action).
-            next_q_target: (B, n_actions) target-net Q-values at s' (evaluates it).
-
-        Returns:
-            (B, 1) targets, without gradient.
+        The weights and indices are None unless the buffer's samples carry ``weights``
+        (prioritized replay: then also ``indices``, handed back to ``update_priorities``).
         """
-        best = next_q_online.argmax(dim=1, keepdim=True)
-        next_q = next_q_target.gather(1, best)
-        return (rewards + gamma * (1.0 - dones) * next_q).detach()
+        buffer = self.replay_buffer
+        if _samples_uniformly(buffer):
+            assert isinstance(buffer, PaperReplayBuffer)
+            return buffer.sample_tensors(batch_size), None, None
+        data = buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+        if getattr(data, "discounts", None) is not None:
+            raise ValueError(
+                f"{type(buffer).__name__} returns n-step discounts: DoubleDQN does 1-step "
+                "updates only (n_steps=1, the paper)"
+            )
+        batch = TensorBatch(
+            data.observations, data.actions, data.next_observations, data.dones, data.rewards
+        )
+        weights = getattr(data, "weights", None)
+        if weights is None:
+            return batch, None, None
+        indices = getattr(data, "indices", None)
+        if indices is None:
+            raise ValueError(
+                f"{type(buffer).__name__}.sample() returns weights but no indices: DoubleDQN "
+                "needs both, to hand |δ| back through update_priorities(indices, td_abs)"
+            )
+        weights = th.as_tensor(weights, dtype=th.float32, device=batch.observations.device)
+        return batch, weights.view(-1), indices
 
-    def _loss(self, batch: TensorBatch) -> th.Tensor:
+    def _loss(
+        self, batch: TensorBatch, weights: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The autograd engine's loss: (weighted) mean Huber loss and |δ| (B,), detached."""
         obs, actions, next_obs, dones, rewards = batch
-        if self._fuse:
+        if self._cat_next_obs:
             q_all = self._online(th.cat((obs, next_obs)))
             q, next_q_online = q_all.split(obs.shape[0])
             next_q_online = next_q_online.detach()
@@ -355,33 +380,23 @@ class DoubleDQN(DQN):
                 next_q_online = self._online(next_obs)
         with th.no_grad():
             next_q_target = self._target(next_obs)
-        target = self.double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
+        target = double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
         q_taken = q.gather(1, actions)
-        # Huber with δ = 1 is the paper's clipping of the TD error to [−1, 1].
-        return F.smooth_l1_loss(q_taken, target, beta=1.0)
+        td_abs = (q_taken - target).detach().abs().view(-1)
+        return huber_loss(q_taken, target, weights), td_abs
 
-    def _manual_update(self, batch: TensorBatch) -> th.Tensor:
-        """One update with hand-written gradients (same maths as ``_loss`` + backward)."""
-        assert self._m_online is not None and self._m_target is not None
-        obs, actions, next_obs, dones, rewards = batch
-        b = obs.shape[0]
-        # One forward over cat(s, s'); the backward pass only touches the s rows.
-        q_all, cache = self._m_online.forward(th.cat((obs, next_obs)))
-        q, next_q_online = q_all[:b], q_all[b:]
-        next_q_target = self._m_target.q_values(next_obs)
-        target = self.double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
-        q_taken = q.gather(1, actions)
-        # d(mean Huber_δ=1)/dq = clip(td, −1, 1) / B: the paper's error clipping.
-        dq = th.zeros_like(q).scatter_(1, actions, (q_taken - target).clamp_(-1.0, 1.0) / b)
-        flat = self._flat
-        grad = flat.cat(self._m_online.backward(cache, dq))
-        if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
-            grad.mul_((self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0))
-        if not rmsprop_step(self.policy.optimizer, flat, grad):
-            for p, g in zip(flat.params, flat.views(grad), strict=True):
-                p.grad = g
-            self.policy.optimizer.step()
-        return F.smooth_l1_loss(q_taken, target, beta=1.0)
+    def _autograd_update(
+        self, batch: TensorBatch, weights: th.Tensor | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """One update of the reference engine: SB3's autograd and the torch optimizer."""
+        optimizer = self.policy.optimizer
+        loss, td_abs = self._loss(batch, weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.max_grad_norm is not None:
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        optimizer.step()
+        return loss, td_abs
 
     def _param_version(self) -> int:
         """Grows with every in-place change of the online parameters or their flat storage.
@@ -391,91 +406,105 @@ class DoubleDQN(DQN):
         """
         return self._flat.flat._version + sum(p._version for p in self._flat.params)
 
-    def _fused_update(self) -> FusedUpdate | None:
-        """The whole-update function where it applies (see ``compile_update``), else None."""
-        if (
-            not getattr(self, "compile_update", False)
-            or self._m_online is None
-            or self.device.type != "cpu"
-            or not isinstance(self.replay_buffer, PaperReplayBuffer)
-        ):
+    def _hand_written_engine(self) -> FusedUpdate | None:
+        """The hand-written update where it applies (see ``manual_grad``), else None.
+
+        It applies to the nets :class:`~truck_lanes.agents.manual.ManualQNet` supports with
+        plain RMSprop; it runs compiled with ``compile_update`` on a CPU device.
+        """
+        if self._m_online is None:
             return None
+        # First re-share storage (after copy.deepcopy), then bind the optimizer state to it.
+        self._flat.ensure_bound()
+        self._flat_target.ensure_bound()
         group = bind_rmsprop_state(self.policy.optimizer, self._flat)
         if group is None:
             return None
-        key = (float(group["alpha"]), float(group["eps"]), self.max_grad_norm)
-        if self._fused is None or self._fused.key() != key:
-            self._fused = FusedUpdate(
+        compile = bool(getattr(self, "compile_update", False)) and self.device.type == "cpu"
+        engine = self._update_engine
+        key = (self.gamma, float(group["alpha"]), float(group["eps"]), self.max_grad_norm, compile)
+        if engine is None or engine.key() != key:
+            engine = self._update_engine = FusedUpdate(
                 self._m_online.spec,
                 [tuple(p.shape) for p in self._flat.params],
-                gamma=self.gamma,
-                alpha=key[0],
-                eps=key[1],
-                max_grad_norm=self.max_grad_norm,
-                compile=True,
+                gamma=key[0],
+                alpha=key[1],
+                eps=key[2],
+                max_grad_norm=key[3],
+                compile=compile,
             )
-        return self._fused
+        return engine
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
-        """Do ``gradient_steps`` Double DQN updates on uniform mini-batches."""
+        """Do ``gradient_steps`` Double DQN updates on mini-batches from the replay buffer.
+
+        Uniform replay (the paper) samples uniformly and weights every sample alike. A buffer
+        whose samples carry ``weights`` (B,) and ``indices`` (prioritized replay) gets each
+        update's importance-sampling weights in the Huber loss, and its per-sample
+        |δ| = |y − Q(s, a)| (a (B,) tensor, detached, before the update) through
+        ``replay_buffer.update_priorities(indices, td_abs)``.
+        """
         self._update_learning_rate(self.policy.optimizer)
-        buffer = self.replay_buffer
-        sample = (
-            buffer.sample_tensors
-            if isinstance(buffer, PaperReplayBuffer)
-            else lambda n: TensorBatch(*buffer.sample(n)[:5])  # type: ignore[union-attr]
-        )
-        optimizer = self.policy.optimizer
+        engine = self._hand_written_engine()
         loss = th.zeros(())
-        if self._m_online is not None:
-            self._flat.ensure_bound()
-            self._flat_target.ensure_bound()
-        fused = self._fused_update()
-        if fused is not None:
-            assert isinstance(buffer, PaperReplayBuffer)
-            storage = buffer.storage()
-            lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
-            steps = [optimizer.state[p]["step"] for p in self._flat.params]
-            flat, target = self._flat, self._flat_target
-            last_obs = self._last_obs
-            one_obs = (1, *flat_obs_shape(self.observation_space))
-            act_obs = (
-                th.as_tensor(last_obs, dtype=th.float32)
-                if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
-                else th.zeros(one_obs)
-            )
+        if engine is None:
             for _ in range(gradient_steps):
-                idx = buffer.sample_indices(batch_size)
-                loss, action = fused(
-                    flat.flat, flat.square_avg, target.flat, storage, idx, lr, steps, act_obs
-                )
-            # The greedy action for the next step, valid while neither the observation
-            # nor the parameters change.
-            self._next_greedy = (last_obs, action.numpy(), self._param_version())
-            gradient_steps = 0
-        for _ in range(gradient_steps):
-            batch = sample(batch_size)
-            if self._m_online is not None:
-                loss = self._manual_update(batch)
-                continue
-            loss = self._loss(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.max_grad_norm is not None:
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
-            optimizer.step()
+                batch, weights, indices = self._sample(batch_size)
+                loss, td_abs = self._autograd_update(batch, weights)
+                if weights is not None:
+                    self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
+        elif gradient_steps > 0:
+            loss = self._hand_written_updates(engine, gradient_steps, batch_size)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", loss.item())
 
+    def _hand_written_updates(
+        self, engine: FusedUpdate, gradient_steps: int, batch_size: int
+    ) -> th.Tensor:
+        """``gradient_steps`` updates with ``engine``; returns the last loss."""
+        optimizer = self.policy.optimizer
+        flat, target = self._flat, self._flat_target
+        lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
+        steps = [optimizer.state[p]["step"] for p in flat.params]
+        last_obs = self._last_obs
+        one_obs = (1, *flat_obs_shape(self.observation_space))
+        act_obs = (
+            th.as_tensor(last_obs, dtype=th.float32, device=self.device)
+            if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
+            else th.zeros(one_obs, device=self.device)
+        )
+        buffer = self.replay_buffer
+        uniform_storage = _samples_uniformly(buffer) and self.device.type == "cpu"
+        if uniform_storage:
+            assert isinstance(buffer, PaperReplayBuffer)
+            storage = buffer.storage()
+        for _ in range(gradient_steps):
+            if uniform_storage:
+                # The batch is gathered inside the (compiled) update, from the whole storage.
+                idx = buffer.sample_indices(batch_size)  # type: ignore[union-attr]
+                weights, indices = None, None
+            else:
+                batch, weights, indices = self._sample(batch_size)
+                storage = batch
+                idx = th.arange(batch.observations.shape[0], device=self.device)
+            loss, td_abs, action = engine(
+                flat.flat, flat.square_avg, target.flat, storage, idx, weights, lr, steps, act_obs
+            )
+            if weights is not None:
+                self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
+        # The greedy action for the next step, valid while neither the observation nor the
+        # parameters change.
+        self._next_greedy = (last_obs, action.cpu().numpy(), self._param_version())
+        return loss
+
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
-            "_fuse",
+            "_cat_next_obs",
             "_m_online",
-            "_m_target",
             "_flat",
             "_flat_target",
-            "_fused",
+            "_update_engine",
             "_next_greedy",
         ]

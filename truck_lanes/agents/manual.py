@@ -1,15 +1,16 @@
-"""Hand-written forward and backward passes of the paper's two Q-networks.
+"""The hand-written Double DQN update: forward and backward passes of the paper's Q-networks.
 
 On one CPU core these nets are small enough that torch's per-op overhead, not arithmetic,
-sets the speed (SPEC §9): autograd's graph bookkeeping made a backward pass of the 3.9k-
-parameter CNN cost about 450 µs, five times its forward pass. :class:`ManualQNet` computes
-the same gradients with a fixed, short list of tensor ops, and :func:`rmsprop_step` applies
-torch's RMSprop update with four ``_foreach`` calls on the optimizer's own state. Both are the
-same mathematics as autograd plus ``torch.optim.RMSprop``; tests compare them to those.
+sets the speed (docs/training.md, "Speed"): autograd's graph bookkeeping made a backward pass
+of the 3.9k-parameter CNN cost about 450 µs, five times its forward pass.
+:func:`q_forward` and :func:`q_backward` compute the same Q-values and gradients with a
+fixed, short list of tensor ops (:class:`ManualQNet` binds them to one network).
 
-:class:`FusedUpdate` goes one step further: the whole update (batch gather, both forwards,
-target, backward, RMSprop), written with the same pure functions (:func:`q_forward`,
-:func:`q_backward`), as one function that ``torch.compile`` turns into a few C++ kernels.
+:class:`FusedUpdate` is the whole update written with them (batch gather, both forwards,
+:func:`double_q_target`, the gradient of :func:`huber_loss`, backward, RMSprop) as one pure
+function, which runs as it is or through ``torch.compile`` as a few C++ kernels. It is the
+second of DoubleDQN's two update engines; the first, the reference, is SB3's autograd with
+``torch.optim.RMSprop``, and tests compare the two.
 
 Supported: a :class:`~stable_baselines3.dqn.policies.QNetwork` whose features extractor is a
 :class:`~truck_lanes.agents.networks.VehicleConvExtractor` or SB3's ``FlattenExtractor``, and
@@ -27,6 +28,7 @@ from typing import Any, NamedTuple
 import torch as th
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
+from torch.nn import functional as F
 
 from truck_lanes.agents.networks import N_EGO, N_VEHICLE_FEATURES, VehicleConvExtractor
 
@@ -252,44 +254,62 @@ def bind_rmsprop_state(optimizer: th.optim.Optimizer, flat: FlatParams) -> dict[
     return group
 
 
-@th.no_grad()
-def rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams, grad: th.Tensor) -> bool:
-    """One ``torch.optim.RMSprop`` step with the given flat gradient.
+def double_q_target(
+    rewards: th.Tensor,
+    dones: th.Tensor,
+    gamma: float,
+    next_q_online: th.Tensor,
+    next_q_target: th.Tensor,
+) -> th.Tensor:
+    """The Double DQN target (van Hasselt et al. 2016; paper Eq. 3).
 
-    ``v ← α·v + (1 − α)·g²; p ← p − lr·g / (√v + ε)``: torch's non-centred RMSprop without
-    momentum or weight decay. Its state (``step``, ``square_avg``) stays in torch's format,
-    as views of one flat tensor, so ``optimizer.state_dict()``, ``load_state_dict`` and a
-    later ``optimizer.step()`` all continue seamlessly.
+    ``y = r + γ·(1 − done)·Q_target(s', argmax_a Q_online(s', a))``. Both update engines
+    (SB3's autograd in :class:`~truck_lanes.agents.dqn.DoubleDQN` and :class:`FusedUpdate`)
+    call this one function.
+
+    Args:
+        rewards: (B, 1).
+        dones: (B, 1), 1 for terminal transitions.
+        gamma: discount γ.
+        next_q_online: (B, n_actions) online-net Q-values at s' (selects the action).
+        next_q_target: (B, n_actions) target-net Q-values at s' (evaluates it).
 
     Returns:
-        False (and does nothing) when the optimizer or its settings are not that case.
+        (B, 1) targets, without gradient.
     """
-    group = bind_rmsprop_state(optimizer, flat)
-    if group is None:
-        return False
-    sq = flat.square_avg
-    alpha, eps, lr = group["alpha"], group["eps"], group["lr"]
-    sq.mul_(alpha).addcmul_(grad, grad, value=1.0 - alpha)
-    flat.flat.addcdiv_(grad, sq.sqrt().add_(eps), value=-lr)
-    count_rmsprop_step(optimizer, flat)
-    return True
+    best = next_q_online.argmax(dim=1, keepdim=True)
+    next_q = next_q_target.gather(1, best)
+    return (rewards + gamma * (1.0 - dones) * next_q).detach()
 
 
-def count_rmsprop_step(optimizer: th.optim.Optimizer, flat: FlatParams) -> None:
-    """Advance RMSprop's per-parameter ``step`` counters by one."""
-    th._foreach_add_([optimizer.state[p]["step"] for p in flat.params], 1.0)
+def huber_loss(q_taken: th.Tensor, target: th.Tensor, weights: th.Tensor | None) -> th.Tensor:
+    """The mean Huber loss (δ = 1) of ``q_taken`` against ``target``, weighted per sample.
+
+    Huber with δ = 1 is the paper's clipping of the TD error to [−1, 1].
+
+    Args:
+        q_taken: (B, 1) Q(s, a) of the actions taken.
+        target: (B, 1) targets.
+        weights: (B,) importance-sampling weights ``w``, or None (uniform replay): the loss is
+            ``mean_i(w_i·Huber(δ_i))``, and exactly SB3's ``smooth_l1_loss`` without weights.
+    """
+    if weights is None:
+        return F.smooth_l1_loss(q_taken, target, beta=1.0)
+    per_sample = F.smooth_l1_loss(q_taken, target, beta=1.0, reduction="none")
+    return (weights.view(-1, 1) * per_sample).mean()
 
 
 class FusedUpdate:
     """One whole Double DQN update as a single function, optionally ``torch.compile``-d.
 
     Gathers the mini-batch from the replay storage, runs the online forward over
-    ``cat(s, s')`` and the target forward over s', forms the Double DQN target and the
-    gradient of the mean Huber loss (δ = 1), back-propagates by hand, optionally clips the
-    gradient norm, and applies RMSprop in place on the flat parameters and averages. The same
-    mathematics as :meth:`~truck_lanes.agents.dqn.DoubleDQN._manual_update`. Compiled, the
-    update's 80 or so small tensor ops run as a few fused C++ kernels around the matrix
-    multiplications, which removes most of torch's per-op overhead (SPEC §9).
+    ``cat(s, s')`` and the target forward over s', forms the Double DQN target
+    (:func:`double_q_target`) and the gradient of the (weighted) mean Huber loss
+    (:func:`huber_loss`), back-propagates by hand, optionally clips the gradient norm, and
+    applies torch's RMSprop update in place on the flat parameters and averages. Uncompiled,
+    this is the hand-written update; compiled, its 80 or so small tensor ops run as a few
+    fused C++ kernels around the matrix multiplications, which removes most of torch's per-op
+    overhead (docs/training.md, "Speed"). Tests compare both with SB3's autograd update.
 
     Args:
         spec: the network's shape facts.
@@ -317,7 +337,9 @@ class FusedUpdate:
         self.numel = [int(math.prod(s)) for s in self.shapes]
         self.gamma, self.alpha, self.eps = float(gamma), float(alpha), float(eps)
         self.max_grad_norm = max_grad_norm
+        self.compile_requested = compile
         self.compiled = compile
+        """Whether updates run compiled (False after a failed compile)."""
         # cpp_wrapper: the compiled graph's glue code in C++ rather than Python, which is
         # most of the remaining cost for tensors this small.
         self._fn = (
@@ -336,9 +358,9 @@ class FusedUpdate:
         self._fn = None
         self.compiled = False
 
-    def key(self) -> tuple[float, float, float | None]:
+    def key(self) -> tuple[float, float, float, float | None, bool]:
         """The settings baked into the update (a change needs a new FusedUpdate)."""
-        return (self.alpha, self.eps, self.max_grad_norm)
+        return (self.gamma, self.alpha, self.eps, self.max_grad_norm, self.compile_requested)
 
     def _views(self, flat: th.Tensor) -> list[th.Tensor]:
         out, offset = [], 0
@@ -354,10 +376,11 @@ class FusedUpdate:
         target_flat: th.Tensor,
         storage: Sequence[th.Tensor],
         idx: th.Tensor,
+        weights: th.Tensor | None,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
         act_obs: th.Tensor,
-    ) -> tuple[th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         obs_all, act_all, next_obs_all, done_all, rew_all = storage
         obs = obs_all.index_select(0, idx)
         actions = act_all.index_select(0, idx)
@@ -366,15 +389,18 @@ class FusedUpdate:
         rewards = rew_all.index_select(0, idx)
         b = obs.shape[0]
         params = self._views(flat)
+        # One online forward over cat(s, s'); the backward pass only touches the s rows.
         q_all, cache = q_forward(self.spec, params, th.cat((obs, next_obs)))
         q, next_q_online = q_all[:b], q_all[b:]
         next_q_target = q_forward(self.spec, self._views(target_flat), next_obs)[0]
-        best = next_q_online.argmax(dim=1, keepdim=True)
-        target = rewards + self.gamma * (1.0 - dones) * next_q_target.gather(1, best)
+        target = double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
         q_taken = q.gather(1, actions)
         td = q_taken - target
-        # d(mean Huber_δ=1)/dq = clip(td, −1, 1) / B: the paper's error clipping.
-        dq = th.zeros_like(q).scatter(1, actions, td.clamp(-1.0, 1.0) / b)
+        # d(mean_i w_i·Huber_δ=1(td_i))/dq = w·clip(td, −1, 1) / B: the paper's error clipping.
+        clipped = td.clamp(-1.0, 1.0)
+        if weights is not None:
+            clipped = weights.view(-1, 1) * clipped
+        dq = th.zeros_like(q).scatter(1, actions, clipped / b)
         grad = th.cat([g.reshape(-1) for g in q_backward(self.spec, params, cache, dq)])
         if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
             grad = grad * (self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0)
@@ -382,8 +408,8 @@ class FusedUpdate:
         flat.sub_(lr * grad / (square_avg.sqrt() + self.eps))
         for step in steps:
             step.add_(1.0)
-        loss = th.nn.functional.smooth_l1_loss(q_taken, target, beta=1.0)
-        return loss, self._greedy(flat, act_obs)
+        loss = huber_loss(q_taken, target, weights)
+        return loss, td.abs().view(-1), self._greedy(flat, act_obs)
 
     def _greedy(self, flat: th.Tensor, obs: th.Tensor) -> th.Tensor:
         return q_forward(self.spec, self._views(flat), obs)[0].argmax(dim=1)
@@ -396,30 +422,38 @@ class FusedUpdate:
         target_flat: th.Tensor,
         storage: Sequence[th.Tensor],
         idx: th.Tensor,
+        weights: th.Tensor | None,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
         act_obs: th.Tensor,
-    ) -> tuple[th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Do one update in place on ``flat``, ``square_avg`` and RMSprop's ``steps``.
 
         Args:
             flat: the online net's flat parameters.
             square_avg: RMSprop's flat running average of squared gradients.
             target_flat: the target net's flat parameters.
-            storage: the replay storage, see ``PaperReplayBuffer.storage``.
-            idx: (B,) mini-batch rows of the storage.
+            storage: (observations, actions, next observations, dones, rewards), one row per
+                transition: the whole replay storage (``PaperReplayBuffer.storage``) or an
+                already sampled mini-batch.
+            idx: (B,) rows of ``storage`` that form the mini-batch.
+            weights: (B,) importance-sampling weights of the rows (prioritized replay), or
+                None (uniform replay).
             lr: 0-d learning rate.
             steps: RMSprop's per-parameter step counters.
             act_obs: (n, obs_dim) observations to act on after the update.
 
         Returns:
-            The mini-batch's mean Huber loss (before the update), and the greedy actions
-            (n,) for ``act_obs`` of the updated net: the next env step's action, computed
-            here because one compiled call costs less than a separate forward pass.
+            The mini-batch's (weighted) mean Huber loss, before the update; the per-sample
+            |δ| = |y − Q(s, a)| (B,), before the update, for a priority update; and the
+            greedy actions (n,) for ``act_obs`` of the updated net: the next env step's
+            action, computed here because one compiled call costs less than a separate
+            forward pass.
         """
+        args = (flat, square_avg, target_flat, storage, idx, weights, lr, steps, act_obs)
         if self._fn is not None:
             try:
-                return self._fn(flat, square_avg, target_flat, storage, idx, lr, steps, act_obs)
+                return self._fn(*args)
             except Exception as exc:  # any compiler failure: run uncompiled
                 self._compile_failed(exc)
-        return self._update(flat, square_avg, target_flat, storage, idx, lr, steps, act_obs)
+        return self._update(*args)
