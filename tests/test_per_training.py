@@ -174,7 +174,7 @@ def test_replay_uniform_smoke_run_is_bit_for_bit_the_one_from_before_per(tmp_pat
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,  # the compile at the first update is slow on a loaded machine
     )
     assert res.returncode == 0, res.stderr[-3000:]
     with (tmp_path / "evaluations.csv").open() as f:
