@@ -49,6 +49,7 @@ from truck_lanes.agents.checkpoints import (
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
 from truck_lanes.agents.networks import net_policy_kwargs
+from truck_lanes.agents.per import PrioritizedReplayBuffer
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +107,13 @@ def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQ
         rmsprop_alpha=t.rmsprop_alpha,
         rmsprop_eps=t.rmsprop_eps,
     )
+    replay: dict[str, Any] = {}
+    if cfg.replay.name == "per":
+        r = cfg.replay
+        replay["replay_buffer_class"] = PrioritizedReplayBuffer
+        replay["replay_buffer_kwargs"] = dict(
+            alpha=r.alpha, beta0=r.beta0, beta_steps=r.beta_steps, eps=r.eps
+        )
     kwargs: dict[str, Any] = dict(
         policy="MlpPolicy",
         env=env,
@@ -127,6 +135,7 @@ def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQ
         seed=cfg.seed,
         device=cfg.device,
         verbose=cfg.verbose,
+        **replay,
     )
     return DoubleDQN(**{**kwargs, **overrides})
 
