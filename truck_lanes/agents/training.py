@@ -50,6 +50,7 @@ from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
 from truck_lanes.agents.networks import net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
+from truck_lanes.agents.vec_env import wrap_single_env
 
 log = logging.getLogger(__name__)
 
@@ -430,7 +431,8 @@ def _train(
     import truck_lanes
 
     spec = env_spec(cfg)
-    env = make_env(cfg)
+    # SB3's Monitor in a VecEnv without DummyVecEnv's per-step deep copies (vec_env.py).
+    env = wrap_single_env(make_env(cfg))
     previous = RunRecord.read(run_dir) if point is not None else None
     if point is not None:
         loaded = load_checkpoint(
