@@ -20,6 +20,13 @@ Usage::
 
     python benchmarks/bench_training.py                # CNN and FCNN, ~2 minutes
     python benchmarks/bench_training.py --nets cnn --steps 6000
+    python benchmarks/bench_training.py --only-compiled --eps 0.1   # the late phase
+
+``--only-compiled`` times the CLI's configurations side by side in one process: the compiled
+update on SB3's ``DummyVecEnv`` (the 0.2.0 default), on ``SingleEnvVecEnv`` (the training
+run's VecEnv since issue 11) and, with it, ``train.precision=bf16``. ``--eps 0.1`` fixes ε at
+its final value for the timed steps (three quarters of a 2M-step run), where the greedy
+action comes from the update; by default ε ≈ 1 (the first steps after learning starts).
 """
 
 from __future__ import annotations
@@ -200,6 +207,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=1000, help="learning_starts of the bench")
     ap.add_argument("--skip-stock", action="store_true")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    ap.add_argument("--only-compiled", action="store_true", help="the compiled variants only")
+    ap.add_argument("--eps", type=float, default=None, help="fixed ε (default: the schedule)")
     args = ap.parse_args()
     record: dict[str, Any] = {
         "command": "python benchmarks/bench_training.py " + " ".join(sys.argv[1:]),
@@ -212,6 +221,9 @@ def main() -> None:
     w_sps = warmup_sps()
     record["warmup_steps_per_s"] = w_sps
     print(f"warm-up (random actions, no training): {w_sps:,.0f} steps/s")
+    if args.only_compiled:
+        only_compiled(args, record)
+        return
     for net in args.nets:
         steps = args.steps or (8000 if net == "cnn" else 3000)
         ours, model = run("double_dqn", net, "linear", steps, args.warmup)
@@ -283,6 +295,41 @@ def main() -> None:
                 f" {peak:.1f} GFLOP/s → {100 * achieved / peak:.0f}% of it"
             )
         record[net] = rec
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(record, indent=2))
+        print(f"wrote {args.out}")
+
+
+COMPILED_KINDS = (
+    "double_dqn_compiled",
+    "double_dqn_compiled_lean",
+    "double_dqn_compiled_lean_bf16",
+)
+
+
+def only_compiled(args: argparse.Namespace, record: dict[str, Any]) -> None:
+    """The compiled configurations, interleaved twice, best of the two (a loaded machine)."""
+    record["eps"] = args.eps
+    for net in args.nets:
+        steps = args.steps or (8000 if net == "cnn" else 3000)
+        rec: dict[str, Any] = {k: [] for k in COMPILED_KINDS}
+        for _ in range(2):
+            for kind in COMPILED_KINDS:
+                sps, _ = run(kind, net, "linear", steps, args.warmup, args.eps)
+                rec[kind].append(sps)
+                print(f"[{net}] {kind}: {sps:,.0f} train steps/s", flush=True)
+        best = {k: max(v) for k, v in rec.items()}
+        base = best["double_dqn_compiled"]
+        record[net] = {
+            "train_steps_per_s": rec,
+            "best_train_steps_per_s": best,
+            "ratio_to_dummy_vec_env_fp32": {k: v / base for k, v in best.items()},
+        }
+        print(
+            f"[{net}] best of two, ratio to DummyVecEnv fp32: "
+            + ", ".join(f"{k} {v / base:.2f}x" for k, v in best.items())
+        )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(record, indent=2))

@@ -138,8 +138,13 @@ class TrainConfig:
     """``torch.compile`` each whole update (CPU): the same results, faster, after 20-40 s of
     compiling; the gain is measured in docs/training.md, "Speed". Needs a C++ compiler;
     without one, training goes on uncompiled with a warning. See DoubleDQN."""
+    precision: str = "fp32"
+    """Matmul precision of the compiled update: "fp32", or "bf16" (the hidden layers'
+    matmuls in bfloat16 on AMX, with float32 weights, optimizer state and loss; float32
+    with a warning on a CPU without AMX). See docs/training.md, "Speed"."""
 
     def __post_init__(self) -> None:
+        _allowed("train.precision", self.precision, ("fp32", "bf16"))
         for name in (
             "total_timesteps",
             "learning_rate",

@@ -61,6 +61,7 @@ from truck_lanes.agents.manual import (
     bind_rmsprop_state,
     double_q_target,
     huber_loss,
+    resolve_precision,
 )
 from truck_lanes.agents.per import PrioritizedReplayBuffer
 
@@ -176,6 +177,19 @@ class DoubleDQN(DQN):
             the same mathematics, faster after a compile of about 20-40 s at the first
             update (docs/training.md, "Speed"). Needs a C++ compiler; if compiling fails,
             training goes on uncompiled with a warning.
+        manual_grad: compute forward and backward passes by hand
+            (:mod:`truck_lanes.agents.manual`; the same gradients, far fewer ops); None = when
+            the network is supported, False = always autograd.
+        compile_update: with the hand-written passes, plain RMSprop and a CPU device, run
+            each whole update (batch gather, both forwards, target, backward, RMSprop) as
+            one ``torch.compile``-d function (:class:`~truck_lanes.agents.manual.FusedUpdate`):
+            the same mathematics, about 2.5x faster per update, after a compile of
+            20-40 s at the first update. Needs a C++ compiler; if compiling fails, training
+            goes on uncompiled with a warning.
+        precision: "fp32", or "bf16": the hand-written engine's hidden-layer matmuls in
+            bfloat16 on the CPU's AMX units, with float32 parameters, RMSprop state, targets
+            and loss (:func:`~truck_lanes.agents.manual.q_forward`). Without AMX, float32
+            with a warning; the autograd engine always runs float32.
         _init_setup_model: SB3's constructor contract (load passes False).
     """
 
@@ -215,6 +229,7 @@ class DoubleDQN(DQN):
         fuse_next_forward: bool | None = None,
         manual_grad: bool | None = None,
         compile_update: bool = _PAPER.compile_update,
+        precision: str = "fp32",
         _init_setup_model: bool = True,
     ) -> None:
         if exploration_steps <= 0:
@@ -227,6 +242,7 @@ class DoubleDQN(DQN):
                 f"{getattr(replay_buffer_class, '__name__', None)}: DoubleDQN does 1-step "
                 "updates only (n_steps=1, the paper), without n-step replay buffers"
             )
+        resolve_precision(precision)  # fails early on a bad name
         self.drop_last_transition = drop_last_transition
         if replay_buffer_class is None or issubclass(replay_buffer_class, PaperReplayBuffer):
             replay_buffer_class = replay_buffer_class or PaperReplayBuffer
@@ -271,6 +287,7 @@ class DoubleDQN(DQN):
         self.fuse_next_forward = fuse_next_forward
         self.manual_grad = manual_grad
         self.compile_update = compile_update
+        self.precision = precision
         if _init_setup_model:
             self._setup_model()
 
@@ -478,7 +495,16 @@ class DoubleDQN(DQN):
             return None
         compile = bool(getattr(self, "compile_update", False)) and self.device.type == "cpu"
         engine = self._update_engine
-        key = (self.gamma, float(group["alpha"]), float(group["eps"]), self.max_grad_norm, compile)
+        # Models saved before train.precision existed have no attribute: float32.
+        mm_dtype = resolve_precision(getattr(self, "precision", "fp32"))
+        key = (
+            self.gamma,
+            float(group["alpha"]),
+            float(group["eps"]),
+            self.max_grad_norm,
+            compile,
+            mm_dtype,
+        )
         if engine is None or engine.key() != key:
             engine = self._update_engine = FusedUpdate(
                 self._m_online.spec,
@@ -488,6 +514,7 @@ class DoubleDQN(DQN):
                 eps=key[2],
                 max_grad_norm=key[3],
                 compile=compile,
+                mm_dtype=mm_dtype,
             )
         return engine
 

@@ -62,11 +62,76 @@ class NetSpec(NamedTuple):
     """Linear layers of the head."""
 
 
-def q_forward(spec: NetSpec, params: Sequence[th.Tensor], x: th.Tensor) -> tuple[th.Tensor, Cache]:
+PRECISIONS = ("fp32", "bf16")
+"""``train.precision``: the dtype of the hidden layers' matrix multiplications."""
+
+
+def _mm(a: th.Tensor, b: th.Tensor, mm_dtype: th.dtype | None) -> th.Tensor:
+    """``a @ b``, multiplied in ``mm_dtype`` (None: as they are) and returned as float32.
+
+    In bfloat16 the product accumulates in float32 inside the kernel (oneDNN on AMX) and is
+    rounded to bfloat16 once, at its output.
+    """
+    if mm_dtype is None:
+        return a.mm(b)
+    return a.to(mm_dtype).mm(b.to(mm_dtype)).float()
+
+
+def _linear(a: th.Tensor, w: th.Tensor, bias: th.Tensor, mm_dtype: th.dtype | None) -> th.Tensor:
+    if mm_dtype is None:
+        return th.addmm(bias, a, w.t())
+    return _mm(a, w.t(), mm_dtype) + bias
+
+
+def resolve_precision(precision: str) -> th.dtype | None:
+    """The matmul dtype for ``train.precision`` on this CPU (None: float32).
+
+    ``"bf16"`` needs the CPU's matrix units (AMX): elsewhere bfloat16 matmuls are emulated
+    and slower than float32, so training says so once and runs in float32.
+
+    Raises:
+        ValueError: for a precision other than "fp32" or "bf16".
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(
+            f"precision={precision!r} is not allowed: choose one of {list(PRECISIONS)}"
+        )
+    if precision == "fp32":
+        return None
+    if not _amx_available():
+        global _warned_no_amx
+        if not _warned_no_amx:
+            log.warning(
+                "train.precision=bf16: this CPU has no AMX matrix units for bfloat16; "
+                "training runs in float32"
+            )
+            _warned_no_amx = True
+        return None
+    return th.bfloat16
+
+
+_warned_no_amx = False
+
+
+def _amx_available() -> bool:
+    probe = getattr(th.cpu, "_is_amx_tile_supported", None)
+    return bool(probe is not None and probe())
+
+
+def q_forward(
+    spec: NetSpec,
+    params: Sequence[th.Tensor],
+    x: th.Tensor,
+    mm_dtype: th.dtype | None = None,
+) -> tuple[th.Tensor, Cache]:
     """Q-values of a (N, obs_dim) batch, plus the cache for :func:`q_backward`.
 
     ``params`` are in ``QNetwork.parameters()`` order (extractor, then head; weight before
     bias). Pure tensor code, so that ``torch.compile`` can trace it.
+
+    With ``mm_dtype`` (bfloat16), the matrix multiplications of every layer but the last run
+    in that dtype on float32 parameters; biases, activations and the output layer (the
+    Q-values, a few columns) stay float32.
     """
     conv = None
     i = 0
@@ -75,8 +140,8 @@ def q_forward(spec: NetSpec, params: Sequence[th.Tensor], x: th.Tensor) -> tuple
         i = 4
         n = x.shape[0]
         v = x[:, N_EGO:].reshape(n * spec.n_vehicles, N_VEHICLE_FEATURES)
-        h1 = th.addmm(b1, v, w1.t()).relu_()
-        h2 = th.addmm(b2, h1, w2.t()).relu_()
+        h1 = _linear(v, w1, b1, mm_dtype).relu_()
+        h2 = _linear(h1, w2, b2, mm_dtype).relu_()
         pooled = h2.view(n, spec.n_vehicles, -1).amax(dim=1)
         a = th.cat((pooled, x[:, :N_EGO]), dim=1)
         conv = (v, h1, h2, pooled)
@@ -85,7 +150,8 @@ def q_forward(spec: NetSpec, params: Sequence[th.Tensor], x: th.Tensor) -> tuple
     acts = [a]
     last = spec.n_linears - 1
     for k in range(spec.n_linears):
-        a = th.addmm(params[i + 2 * k + 1], a, params[i + 2 * k].t())
+        dt = mm_dtype if k < last else None
+        a = _linear(a, params[i + 2 * k], params[i + 2 * k + 1], dt)
         if k < last:
             a = a.relu_()
             acts.append(a)
@@ -93,13 +159,18 @@ def q_forward(spec: NetSpec, params: Sequence[th.Tensor], x: th.Tensor) -> tuple
 
 
 def q_backward(
-    spec: NetSpec, params: Sequence[th.Tensor], cache: Cache, dq: th.Tensor
+    spec: NetSpec,
+    params: Sequence[th.Tensor],
+    cache: Cache,
+    dq: th.Tensor,
+    mm_dtype: th.dtype | None = None,
 ) -> list[th.Tensor]:
     """Gradients of the parameters for dL/dQ = ``dq`` on the first ``len(dq)`` rows.
 
     Rows of the cached batch after ``len(dq)`` (e.g. the s' half of a fused
     ``cat(s, s')`` forward) get no gradient and cost nothing here. The gradients come in
-    ``params`` order.
+    ``params`` order, as float32. ``mm_dtype`` as in :func:`q_forward`: the matrix
+    multiplications of the layers it ran in that dtype run in it here too.
     """
     b = dq.shape[0]
     i0 = 4 if spec.conv else 0
@@ -107,10 +178,11 @@ def q_backward(
     g = dq
     for k in range(spec.n_linears - 1, -1, -1):
         a_in = cache.acts[k][:b]
+        dt = mm_dtype if k < spec.n_linears - 1 else None
         grads.append(g.sum(0))  # bias
-        grads.append(g.t().mm(a_in))  # weight
+        grads.append(_mm(g.t(), a_in, dt))  # weight
         if k > 0 or spec.conv:
-            g = g.mm(params[i0 + 2 * k])
+            g = _mm(g, params[i0 + 2 * k], dt)
             if k > 0:
                 g = _threshold_backward(g, a_in, 0)
     if spec.conv:
@@ -127,10 +199,10 @@ def q_backward(
         dh2 = winners.mul_(share.unsqueeze(1)).view(b * nv, f2)
         dh2 = _threshold_backward(dh2, h2[: b * nv], 0)
         grads.append(dh2.sum(0))
-        grads.append(dh2.t().mm(h1[: b * nv]))
-        dh1 = _threshold_backward(dh2.mm(w2), h1[: b * nv], 0)
+        grads.append(_mm(dh2.t(), h1[: b * nv], mm_dtype))
+        dh1 = _threshold_backward(_mm(dh2, w2, mm_dtype), h1[: b * nv], 0)
         grads.append(dh1.sum(0))
-        grads.append(dh1.t().mm(v[: b * nv]))
+        grads.append(_mm(dh1.t(), v[: b * nv], mm_dtype))
     grads.reverse()  # weight before bias, extractor before head: parameters() order
     return grads
 
@@ -319,6 +391,9 @@ class FusedUpdate:
         eps: RMSprop ε (outside the root).
         max_grad_norm: gradient-norm clipping; None = none.
         compile: ``torch.compile`` the update (needs a C++ compiler at run time).
+        mm_dtype: the hidden layers' matmul dtype (``torch.bfloat16``), see
+            :func:`q_forward`; None = float32. Parameters, RMSprop state, the target and
+            the loss stay float32 either way.
     """
 
     def __init__(
@@ -331,8 +406,10 @@ class FusedUpdate:
         eps: float,
         max_grad_norm: float | None,
         compile: bool,
+        mm_dtype: th.dtype | None = None,
     ) -> None:
         self.spec = spec
+        self.mm_dtype = mm_dtype
         self.shapes = [tuple(s) for s in shapes]
         self.numel = [int(math.prod(s)) for s in self.shapes]
         self.gamma, self.alpha, self.eps = float(gamma), float(alpha), float(eps)
@@ -358,9 +435,16 @@ class FusedUpdate:
         self._fn = None
         self.compiled = False
 
-    def key(self) -> tuple[float, float, float, float | None, bool]:
+    def key(self) -> tuple[float, float, float, float | None, bool, th.dtype | None]:
         """The settings baked into the update (a change needs a new FusedUpdate)."""
-        return (self.gamma, self.alpha, self.eps, self.max_grad_norm, self.compile_requested)
+        return (
+            self.gamma,
+            self.alpha,
+            self.eps,
+            self.max_grad_norm,
+            self.compile_requested,
+            self.mm_dtype,
+        )
 
     def _views(self, flat: th.Tensor) -> list[th.Tensor]:
         out, offset = [], 0
@@ -390,9 +474,10 @@ class FusedUpdate:
         b = obs.shape[0]
         params = self._views(flat)
         # One online forward over cat(s, s'); the backward pass only touches the s rows.
-        q_all, cache = q_forward(self.spec, params, th.cat((obs, next_obs)))
+        mm = self.mm_dtype
+        q_all, cache = q_forward(self.spec, params, th.cat((obs, next_obs)), mm)
         q, next_q_online = q_all[:b], q_all[b:]
-        next_q_target = q_forward(self.spec, self._views(target_flat), next_obs)[0]
+        next_q_target = q_forward(self.spec, self._views(target_flat), next_obs, mm)[0]
         target = double_q_target(rewards, dones, self.gamma, next_q_online, next_q_target)
         q_taken = q.gather(1, actions)
         td = q_taken - target
@@ -401,7 +486,7 @@ class FusedUpdate:
         if weights is not None:
             clipped = weights.view(-1, 1) * clipped
         dq = th.zeros_like(q).scatter(1, actions, clipped / b)
-        grad = th.cat([g.reshape(-1) for g in q_backward(self.spec, params, cache, dq)])
+        grad = th.cat([g.reshape(-1) for g in q_backward(self.spec, params, cache, dq, mm)])
         if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
             grad = grad * (self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0)
         square_avg.mul_(self.alpha).add_(grad * grad * (1.0 - self.alpha))
@@ -412,6 +497,9 @@ class FusedUpdate:
         return loss, td.abs().view(-1), self._greedy(flat, act_obs)
 
     def _greedy(self, flat: th.Tensor, obs: th.Tensor) -> th.Tensor:
+        # Float32 even with a bfloat16 mm_dtype: the action is the master weights' (what
+        # greedy_actions and the evaluation compute), and it reads the updated parameters
+        # once instead of recomputing their RMSprop update for a bfloat16 copy.
         return q_forward(self.spec, self._views(flat), obs)[0].argmax(dim=1)
 
     @th.no_grad()

@@ -132,6 +132,7 @@ def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQ
         max_grad_norm=t.max_grad_norm,
         drop_last_transition=t.drop_last_transition,
         compile_update=t.compile_update,
+        precision=t.precision,
         policy_kwargs=policy_kwargs,
         seed=cfg.seed,
         device=cfg.device,
@@ -246,6 +247,7 @@ RESUME_MAY_CHANGE = (
     "resume",
     "train.total_timesteps",
     "train.compile_update",
+    "train.precision",
     "progress_interval_s",
     "verbose",
     "torch_threads",
@@ -445,6 +447,7 @@ def _train(
             out(note)
         # How updates are computed is this process's choice, not the checkpoint's.
         model.compile_update = cfg.train.compile_update
+        model.precision = cfg.train.precision
         dropped = truncate_evaluations(run_dir / EVAL_CSV, point.timesteps)
         out(
             f"resuming from {point.model_path.name} (step {point.timesteps:,}, "
