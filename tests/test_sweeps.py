@@ -155,7 +155,7 @@ def test_command_line_narrows_a_sweep(tmp_path: Path) -> None:
 
 def test_experiments_do_not_choose_a_launcher() -> None:
     # SPEC §9: the launcher belongs in the primary config or on the command line.
-    for name in ("paper_highway", "paper_overtake"):
+    for name in ("paper_highway", "paper_overtake", "bf16_check"):
         cfg = yaml.safe_load((CONF / "experiment" / f"{name}.yaml").read_text())
         defaults = cfg.get("defaults", [])
         assert not any("hydra/launcher" in str(d) for d in defaults), name
