@@ -51,6 +51,7 @@ def test_sim_sources_import_only_numpy_numba_and_the_standard_library() -> None:
         "__future__",
         "functools",
         "hashlib",
+        "logging",
         "pathlib",
         "truck_lanes",
     }

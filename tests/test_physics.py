@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,3 +156,86 @@ def test_car_brakes_for_the_truck_cutting_in_ahead() -> None:
     min_acc_stay, _ = run(cut_in=False)
     assert min_acc_stay > -0.5  # the truck in its own lane does not bother the car
     assert min_acc_cut < -1.5  # the car brakes once the truck's body enters its lane
+
+
+def test_packed_parameters_have_one_index_each() -> None:
+    from truck_lanes.sim import layout
+    from truck_lanes.sim.params import overtake_scenario
+
+    indices = {v for k, v in vars(layout).items() if k.startswith("P_") and k != "P_COLS"}
+    assert indices == set(range(layout.P_COLS))
+    params = SimParams(scenario=overtake_scenario())
+    p = layout.pack_params(params)
+    assert p.shape == (layout.P_COLS,)
+    assert p[layout.P_TRUCK_HW] == params.truck.width / 2
+    assert p[layout.P_NSUB] == params.substeps == 10
+    assert p[layout.P_OBS_DS] == 1000.0  # overtaking sees 1,000 m since envs 0.2
+    assert p[layout.P_OBS_SETPOINT] == 1.0
+    assert (
+        layout.pack_params(params.replace(obs_lane_flags="front_axle"))[layout.P_OBS_SETPOINT]
+        == 0.0
+    )
+
+
+def test_observation_layout_is_the_envs_box_and_the_cnns_slices() -> None:
+    from truck_lanes.agents.networks import N_EGO, N_VEHICLE_FEATURES
+    from truck_lanes.envs.truck_env import observation_space
+    from truck_lanes.sim import OBS_EGO, OBS_PER_VEHICLE, OBS_SIZE, OBS_VEHICLES, obs_slot
+
+    assert OBS_SIZE == OBS_EGO + OBS_VEHICLES * OBS_PER_VEHICLE == 27
+    assert [obs_slot(i) for i in range(OBS_VEHICLES)] == list(range(3, 27, 3))
+    box = observation_space()
+    assert box.shape == (OBS_SIZE,)
+    assert list(box.low[:3]) == [0.0] * 3 and list(box.high[:3]) == [1.0] * 3
+    assert list(box.low[obs_slot(7) :]) == [-1.0, -2.0, -1.0]
+    assert (N_EGO, N_VEHICLE_FEATURES) == (OBS_EGO, OBS_PER_VEHICLE)
+
+
+def test_ego_status_and_vehicle_views() -> None:
+    sim = sim_with(scene([(60.0, 1, 20.0)]))
+    st = sim.status(0)
+    assert (st.lane, st.setpoint_lane, st.collided_with) == (1, 1, -1)
+    assert not (st.done or st.collided or st.off_road or st.changing_lane)
+    assert st.speed == pytest.approx(25.0)
+    car = sim.vehicle(0, 1)
+    assert (car.lane, car.oncoming, car.active) == (1, False, True)
+    assert car.speed == pytest.approx(20.0)
+    assert car.x - sim.ego_centre(0) == pytest.approx(60.0)
+    with pytest.raises(ValueError, match="slot=0"):
+        sim.vehicle(0, 0)
+    decide(sim, lateral=1)
+    sim.advance(ROWS)
+    st = sim.status(0)
+    assert st.setpoint_lane == 2 and st.changing_lane and st.time == pytest.approx(1.0)
+    pose = sim.pose(0)
+    assert pose.heading > 0.0 and pose.front_axle_y > pose.y  # turning left
+
+
+def test_importing_the_sim_leaves_the_kernel_cache_alone() -> None:
+    import subprocess
+    import sys
+
+    code = "import truck_lanes.sim, truck_lanes.sim._jit_cache as j; print(j._checked)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_the_cache_check_says_so_when_it_recompiles(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from truck_lanes.sim import _jit_cache
+
+    (tmp_path / "kernel.py").write_text("x = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    (cache / "kernel.f-1.nbi").write_bytes(b"stale")
+    monkeypatch.setattr(_jit_cache, "_HERE", tmp_path)
+    monkeypatch.setattr(_jit_cache, "_checked", False)
+    with caplog.at_level("WARNING", logger="truck_lanes.sim"):
+        _jit_cache.ensure_fresh_cache()
+        _jit_cache.ensure_fresh_cache()  # once per process
+    assert len(caplog.records) == 1 and "compiling" in caplog.records[0].getMessage()
+    assert not (cache / "kernel.f-1.nbi").exists()
+    assert not _jit_cache.invalidate_stale_cache()  # sources unchanged: the cache stays
+    (tmp_path / "kernel.py").write_text("x = 2\n")
+    assert _jit_cache.invalidate_stale_cache()

@@ -14,10 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from truck_lanes import ENV_IDS
+from truck_lanes.envs import AGENTS, SCENARIOS
 
-AGENTS = ("agent1", "agent2")
 NETS = ("fcnn", "cnn")
-SCENARIOS = ("highway", "overtake")
 
 
 def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:

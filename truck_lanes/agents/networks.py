@@ -21,10 +21,12 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from torch import nn
 from torch.nn import functional as F
 
-N_EGO = 3
-"""Ego inputs s1..s3 at the start of the observation (speed, lane left, lane right)."""
-N_VEHICLE_FEATURES = 3
-"""Inputs per surrounding vehicle (Δs, Δv, lane offset)."""
+from truck_lanes.sim import OBS_EGO, OBS_PER_VEHICLE
+
+N_EGO = OBS_EGO
+"""Ego inputs s1..s3 at the start of the observation (the simulator's layout)."""
+N_VEHICLE_FEATURES = OBS_PER_VEHICLE
+"""Inputs per surrounding vehicle: Δs, Δv, lane offset (the simulator's layout)."""
 
 ConvImpl = Literal["linear", "conv1d"]
 

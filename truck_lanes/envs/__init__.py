@@ -2,6 +2,15 @@
 
 from truck_lanes import ENV_IDS
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide, episode_end
+from truck_lanes.envs.evaluation import (
+    EVAL_SEED_BASE,
+    PI_HIST_EDGES,
+    EpisodeStats,
+    EvalResult,
+    evaluate,
+    run_episodes,
+)
+from truck_lanes.envs.policies import make_policy
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
     RewardParams,
@@ -15,7 +24,11 @@ __all__ = [
     "ACTION_NAMES",
     "AGENTS",
     "ENV_IDS",
+    "EVAL_SEED_BASE",
+    "PI_HIST_EDGES",
     "SCENARIOS",
+    "EpisodeStats",
+    "EvalResult",
     "RewardParams",
     "TruckEnv",
     "TruckHighwayEnv",
@@ -23,5 +36,8 @@ __all__ = [
     "action_table",
     "decide",
     "episode_end",
+    "evaluate",
+    "make_policy",
     "make_sim_params",
+    "run_episodes",
 ]

@@ -6,8 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from truck_lanes.sim.core import BatchedSim
-from truck_lanes.sim.layout import E_COLL, E_DIST, E_OFF, E_TIME, P_DMAX
+from truck_lanes.sim import BatchedSim
 
 AGENTS = ("agent1", "agent2")
 
@@ -69,15 +68,9 @@ def decide(
 
 
 def episode_end(sim: BatchedSim, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(terminated, truncated)`` per row, after a decision.
+    """``(terminated, truncated)`` per row, after a decision (:meth:`BatchedSim.episode_end`).
 
     A crash or driving off the road terminates. Reaching d_max, checked once per decision,
-    or the scenario's time limit truncates (SPEC §4).
+    or the scenario's time limit truncates (docs/environments.md, "Episode End").
     """
-    ego = sim.ego[rows]
-    terminated = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
-    truncated = ~terminated & (
-        (ego[:, E_DIST] >= sim.p[P_DMAX])
-        | (ego[:, E_TIME] >= sim.params.scenario.max_duration - 1e-9)
-    )
-    return terminated, truncated
+    return sim.episode_end(rows)

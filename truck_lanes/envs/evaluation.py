@@ -22,7 +22,6 @@ from truck_lanes.envs.actions import ACTION_NAMES, action_table, decide
 from truck_lanes.envs.policies import Policy, reference_for
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.core import BatchedSim
-from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, E_OFF, E_TIME
 from truck_lanes.sim.params import SimParams
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -163,14 +162,14 @@ def run_episodes(
             )
     if progress and sys.stderr.isatty():
         print(file=sys.stderr)
-    ego = sim.ego
+    end = sim.outcomes()
     return EpisodeStats(
         seeds=np.asarray(seeds),
-        distance=ego[:, E_DIST].copy(),
-        mean_speed=ego[:, E_DIST] / np.maximum(ego[:, E_TIME], 1e-9),
-        collided=ego[:, E_COLL] != 0.0,
-        off_road=ego[:, E_OFF] != 0.0,
-        near_collisions=ego[:, E_NEAR_COUNT].copy(),
+        distance=end["distance"],
+        mean_speed=end["distance"] / np.maximum(end["time"], 1e-9),
+        collided=end["collided"],
+        off_road=end["off_road"],
+        near_collisions=end["near_collisions"],
         action_counts=counts,
         steps=steps,
         rejections=sim.rejections.copy(),

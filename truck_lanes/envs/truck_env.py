@@ -12,8 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide
-from truck_lanes.sim.core import OBS_SIZE, BatchedSim
-from truck_lanes.sim.layout import E_COLL, E_DIST, E_LANE, E_NEAR, E_OFF, E_SET, E_TIME, V_V
+from truck_lanes.sim import OBS_SIZE, SCENARIO_KINDS, BatchedSim, EgoStatus, obs_bounds
 from truck_lanes.sim.params import (
     ParamError,
     ParamTypeError,
@@ -24,7 +23,8 @@ from truck_lanes.sim.params import (
     overtake_scenario,
 )
 
-SCENARIOS = ("highway", "overtake")
+SCENARIOS = SCENARIO_KINDS
+"""The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``."""
 
 
 @dataclass(frozen=True)
@@ -103,11 +103,8 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
 
 
 def observation_space() -> spaces.Box:
-    """The 27-float Box of SPEC §4, with the bounds each entry can reach."""
-    low = np.tile(np.array([-1.0, -2.0, -1.0], dtype=np.float32), 9)
-    high = np.tile(np.array([1.0, 2.0, 1.0], dtype=np.float32), 9)
-    low[:3] = 0.0
-    high[:3] = 1.0
+    """The observation Box, with the bounds each entry can reach (the simulator's layout)."""
+    low, high = obs_bounds()
     return spaces.Box(low, high, dtype=np.float32)
 
 
@@ -130,7 +127,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     controller's setpoint one lane from the current setpoint, also during a change.
 
     ## Observation Space
-    ``Box(27,)`` of float32:
+    ``Box(27,)`` of float32 (the layout is the simulator's, ``truck_lanes.sim.OBS_*``):
 
     | index | meaning | range |
     |---|---|---|
@@ -227,6 +224,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             for a in range(len(self.action_names))
         ]
         self._needs_reset = True
+        self._status: EgoStatus = self.sim.status(0)
         self._renderer: Any = None
 
     def reset(
@@ -235,6 +233,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         """Draw a new initial state from the env's generator (seeded by ``seed``)."""
         super().reset(seed=seed)
         self.sim.reset(0, self.np_random)
+        self._status = self.sim.status(0)
         self._needs_reset = False
         if self.render_mode == "human":
             self.render()
@@ -260,19 +259,19 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             )
         sim, rows = self.sim, self._rows
         d_max = self.params.scenario.d_max
-        d_before = min(sim.ego[0, E_DIST], d_max)
+        d_before = min(sim.status(0).distance, d_max)
         lateral, accel, use_idm = self._commands[a]
         terminated_a, truncated_a = decide(sim, rows, lateral, accel, use_idm)
         terminated, truncated = bool(terminated_a[0]), bool(truncated_a[0])
         rp = self.reward_params
-        ego = sim.ego[0]
+        ego = self._status = sim.status(0)
         rewards = {
             # Python floats: SB3's DummyVecEnv deep-copies infos every step, and numpy
             # scalars copy far slower.
-            "progress": float(min(ego[E_DIST], d_max) - d_before) / rp.progress_scale,
-            "collision": rp.collision if ego[E_COLL] else 0.0,
-            "off_road": rp.off_road if ego[E_OFF] else 0.0,
-            "near_collision": rp.near_collision if ego[E_NEAR] else 0.0,
+            "progress": (min(ego.distance, d_max) - d_before) / rp.progress_scale,
+            "collision": rp.collision if ego.collided else 0.0,
+            "off_road": rp.off_road if ego.off_road else 0.0,
+            "near_collision": rp.near_collision if ego.near_collision else 0.0,
             "lane_change": rp.lane_change if lateral[0] != 0 else 0.0,
         }
         self._needs_reset = terminated or truncated
@@ -290,19 +289,19 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         return self.sim.observe(self._rows, self._obs)[0].copy()
 
     def _info(self, rewards: dict[str, float] | None) -> dict[str, Any]:
-        ego = self.sim.ego[0]
-        t = ego[E_TIME]
+        ego = self._status
+        t = ego.time
         return {
             "rewards": rewards if rewards is not None else {},
-            "distance": float(ego[E_DIST]),
-            "mean_speed": float(ego[E_DIST] / t) if t > 0 else float(self.sim.veh[0, 0, V_V]),
-            "speed": float(self.sim.veh[0, 0, V_V]),
-            "time": float(t),
-            "collision": bool(ego[E_COLL]),
-            "off_road": bool(ego[E_OFF]),
-            "near_collision": bool(ego[E_NEAR]),
-            "lane": int(ego[E_LANE]),
-            "setpoint_lane": int(ego[E_SET]),
+            "distance": ego.distance,
+            "mean_speed": ego.distance / t if t > 0 else ego.speed,
+            "speed": ego.speed,
+            "time": t,
+            "collision": ego.collided,
+            "off_road": ego.off_road,
+            "near_collision": ego.near_collision,
+            "lane": ego.lane,
+            "setpoint_lane": ego.setpoint_lane,
             "rejections": int(self.sim.rejections[0]),
         }
 

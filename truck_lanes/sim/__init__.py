@@ -8,12 +8,22 @@ Modules:
     trajectory: position-indexed desired-speed trajectories.
     geometry: oriented-box collision tests.
     scenario: highway and overtaking initial states with the rejection rule.
-    core: the batched kernels and :class:`BatchedSim`.
+    layout: the state arrays' columns, the packed parameters and the observation layout.
+    leaders: the neighbour searches of IDM and MOBIL.
+    core: the batched kernels and :class:`BatchedSim`, with a typed view of the ego's status.
 """
 
-from truck_lanes.sim._jit_cache import invalidate_stale_cache
-from truck_lanes.sim.core import OBS_SIZE, BatchedSim, Scene
+from truck_lanes.sim.core import BatchedSim, EgoPose, EgoStatus, Scene, VehicleStatus
+from truck_lanes.sim.layout import (
+    OBS_EGO,
+    OBS_PER_VEHICLE,
+    OBS_SIZE,
+    OBS_VEHICLES,
+    obs_bounds,
+    obs_slot,
+)
 from truck_lanes.sim.params import (
+    SCENARIO_KINDS,
     BodyParams,
     IDMParams,
     LateralParams,
@@ -26,15 +36,16 @@ from truck_lanes.sim.params import (
 )
 from truck_lanes.sim.scenario import Scenario
 
-# numba's on-disk cache only notices edits to the file that defines a kernel, not to the
-# files of the functions it calls; the kernels load it at their first call, so drop it here
-# whenever any simulator source changed.
-invalidate_stale_cache()
-
 __all__ = [
+    "OBS_EGO",
+    "OBS_PER_VEHICLE",
     "OBS_SIZE",
+    "OBS_VEHICLES",
+    "SCENARIO_KINDS",
     "BatchedSim",
     "BodyParams",
+    "EgoPose",
+    "EgoStatus",
     "IDMParams",
     "LateralParams",
     "MOBILParams",
@@ -43,6 +54,9 @@ __all__ = [
     "Scene",
     "SimParams",
     "TrafficParams",
+    "VehicleStatus",
     "highway_scenario",
+    "obs_bounds",
+    "obs_slot",
     "overtake_scenario",
 ]

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
+from truck_lanes.sim._jit_cache import ensure_fresh_cache
 from truck_lanes.sim.geometry import boxes_overlap
 from truck_lanes.sim.kinematics import bicycle_step, semitrailer_step
 from truck_lanes.sim.lateral import integral_gain, two_point_steer_rate
@@ -33,9 +35,18 @@ from truck_lanes.sim.layout import (
     E_STEER,
     E_TIME,
     E_X0,
+    O_DS,
+    O_DV,
+    O_LEFT,
+    O_OFFSET,
+    O_RIGHT,
+    O_SPEED,
+    OBS_SIZE,
+    OBS_VEHICLES,
     P_AMIN,
     P_CAR_HL,
     P_CAR_HW,
+    P_DMAX,
     P_DONE_HEAD,
     P_DONE_LAT,
     P_DT,
@@ -72,86 +83,158 @@ from truck_lanes.sim.layout import (
     V_V0,
     V_X,
     V_Y,
-    car_idm,
     ego_extent,
-    ego_idm_towards,
     front_axle,
     lane_of,
-    neighbour_in_lane,
-    overlaps_lane,
+    obs_slot,
     pack_params,
     tractor_box,
     trailer_box,
 )
+from truck_lanes.sim.leaders import car_idm, car_leader, ego_idm
 from truck_lanes.sim.mobil import mobil_decide
 from truck_lanes.sim.params import SimParams
 from truck_lanes.sim.scenario import Scenario, generate
 from truck_lanes.sim.trajectory import n_segments, trajectory_speed
 
-OBS_SIZE = 27
-N_OBS_VEHICLES = 8
-
 
 @njit(cache=True)
-def _car_leader(
-    veh: np.ndarray,
-    b: int,
-    j: int,
-    ego_rear: float,
-    ego_front: float,
-    ego_lo: float,
-    ego_hi: float,
-    p: np.ndarray,
-) -> tuple[bool, float, float]:
-    """IDM leader of car ``j``: ``(found, gap, leader speed)``.
-
-    The leader is the nearest vehicle ahead, in the car's direction of travel, whose body
-    overlaps the car's lane (SPEC §2 D): so a car brakes for a truck that cuts in. Oncoming
-    cars only follow oncoming cars.
-    """
-    d = veh[b, j, V_DIR]
-    xj = veh[b, j, V_X]
-    lane = int(veh[b, j, V_LANE])
-    hl = p[P_CAR_HL]
-    best_d, gap, v_l, found = 1e18, 0.0, 0.0, False
-    for k in range(1, veh.shape[1]):
-        if k == j or veh[b, k, V_ACTIVE] == 0.0 or veh[b, k, V_DIR] != d:
-            continue
-        if int(veh[b, k, V_LANE]) != lane:
-            continue
-        ahead = (veh[b, k, V_X] - xj) * d
-        if 0.0 < ahead < best_d:
-            best_d, gap, v_l, found = ahead, ahead - 2.0 * hl, veh[b, k, V_V], True
-    if d > 0.0 and overlaps_lane(ego_lo, ego_hi, lane, p):
-        ahead = 0.5 * (ego_rear + ego_front) - xj
-        if 0.0 < ahead < best_d:
-            gap, v_l, found = ego_rear - (xj + hl), veh[b, 0, V_V], True
-    return found, gap, v_l
-
-
-@njit(cache=True)
-def _ego_idm(
+def _accelerations(
     veh: np.ndarray,
     ego: np.ndarray,
+    starts: np.ndarray,
+    speeds: np.ndarray,
     b: int,
-    rear: float,
-    front: float,
-    lo: float,
-    hi: float,
     p: np.ndarray,
-) -> float:
-    # Minimum over the leaders in every lane the body overlaps, plus the setpoint lane.
-    centre = 0.5 * (rear + front)
-    v0 = p[P_VMAX]
-    setpoint = int(ego[b, E_SET])
-    acc = ego_idm_towards(
-        veh, b, neighbour_in_lane(veh, b, setpoint, centre, True, -1), front, v0, p
+    acc: np.ndarray,
+) -> None:
+    """Phase 1: the acceleration of every vehicle of row ``b`` into ``acc``, one snapshot."""
+    rear, front, lo, hi = ego_extent(veh, ego, b, p)
+    for j in range(1, veh.shape[1]):
+        if veh[b, j, V_ACTIVE] == 0.0:
+            continue
+        d = veh[b, j, V_DIR]
+        v0, ptr = trajectory_speed(
+            starts[b, j], speeds[b, j], d * veh[b, j, V_X], int(veh[b, j, V_PTR]), p[P_RAMP]
+        )
+        veh[b, j, V_PTR] = ptr
+        veh[b, j, V_V0] = v0
+        found, gap, v_l = car_leader(veh, b, j, rear, front, lo, hi, p)
+        v = veh[b, j, V_V]
+        acc[j] = car_idm(v, v0, gap, v - v_l, found, p)
+    if ego[b, E_IDM] != 0.0:
+        acc[0] = ego_idm(veh, ego, b, rear, front, lo, hi, p)
+    else:
+        acc[0] = max(ego[b, E_ACMD], p[P_AMIN])
+
+
+@njit(cache=True)
+def _steer(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> float:
+    """Phase 2: the ego's lateral control on the pre-step state; returns the new steer angle."""
+    v_e = veh[b, 0, V_V]
+    psi1 = veh[b, 0, V_PSI]
+    steer = ego[b, E_STEER]
+    _, yf = front_axle(veh, b, p)
+    y_set = ego[b, E_SET] * p[P_LANE_W]
+    k_int = integral_gain(v_e, p[P_KI], p[P_KI_EXP], p[P_KI_VREF], p[P_KI_VMIN])
+    far = max(p[P_FAR_MIN], p[P_FAR_T] * v_e)
+    rate = two_point_steer_rate(
+        yf, psi1, v_e, steer, y_set, p[P_L1], p[P_KF], p[P_KN], k_int, p[P_NEAR_PT], far
     )
-    for lane in range(int(p[P_NLANES])):
-        if lane != setpoint and overlaps_lane(lo, hi, lane, p):
-            leader = neighbour_in_lane(veh, b, lane, centre, True, -1)
-            acc = min(acc, ego_idm_towards(veh, b, leader, front, v0, p))
-    return acc
+    rate = min(max(rate, -p[P_MAX_RATE]), p[P_MAX_RATE])
+    steer = min(max(steer + rate * p[P_DT], -p[P_MAX_STEER]), p[P_MAX_STEER])
+    ego[b, E_STEER] = steer
+    return steer
+
+
+@njit(cache=True)
+def _integrate(
+    veh: np.ndarray, ego: np.ndarray, b: int, acc: np.ndarray, steer: float, p: np.ndarray
+) -> None:
+    """Phase 3: speeds first (clipped), then positions with the mean speed."""
+    dt = p[P_DT]
+    for j in range(veh.shape[1]):
+        if veh[b, j, V_ACTIVE] == 0.0:
+            continue
+        v = veh[b, j, V_V]
+        v_new = max(v + acc[j] * dt, 0.0)
+        if j == 0:
+            v_new = min(v_new, p[P_VMAX])
+        veh[b, j, V_ACC] = (v_new - v) / dt
+        veh[b, j, V_V] = v_new
+        v_mid = 0.5 * (v + v_new)
+        if j == 0:
+            x, y, p1, p2 = semitrailer_step(
+                veh[b, 0, V_X],
+                veh[b, 0, V_Y],
+                veh[b, 0, V_PSI],
+                ego[b, E_PSI2],
+                v_mid,
+                steer,
+                p[P_L1],
+                p[P_L2],
+                dt,
+            )
+            veh[b, 0, V_X], veh[b, 0, V_Y], veh[b, 0, V_PSI] = x, y, p1
+            ego[b, E_PSI2] = p2
+        else:
+            # Cars keep their lanes: a bicycle with zero steering.
+            x, y, _ = bicycle_step(
+                veh[b, j, V_X], veh[b, j, V_Y], veh[b, j, V_PSI], v_mid, 0.0, 1.0, dt
+            )
+            veh[b, j, V_X], veh[b, j, V_Y] = x, y
+    ego[b, E_TIME] += dt
+    ego[b, E_DIST] = veh[b, 0, V_X] - ego[b, E_X0]
+
+
+@njit(cache=True)
+def _lane_change_progress(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> None:
+    """Phase 4: the front-axle lane, and whether a lane change is complete.
+
+    Complete once the front axle is within ``done_lateral_error`` of the setpoint lane's
+    centre and the tractor heading within ``done_heading_error`` (docs/simulator.md,
+    "Lateral control").
+    """
+    _, yf = front_axle(veh, b, p)
+    ego[b, E_LANE] = lane_of(yf, p)
+    if ego[b, E_LC] != 0.0:
+        y_set = ego[b, E_SET] * p[P_LANE_W]
+        if abs(yf - y_set) < p[P_DONE_LAT] and abs(veh[b, 0, V_PSI]) < p[P_DONE_HEAD]:
+            ego[b, E_LC] = 0.0
+
+
+@njit(cache=True)
+def _contacts(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> None:
+    """Phase 5: collisions (oriented boxes, which end the episode) and near collisions.
+
+    A near collision is a bumper gap under ``near_distance`` to a vehicle that overlaps the
+    ego laterally.
+    """
+    rear, front, lo, hi = ego_extent(veh, ego, b, p)
+    tx, ty, tpsi, thl, thw = tractor_box(veh, b, p)
+    lx, ly, lpsi, lhl, lhw = trailer_box(veh, ego, b, p)
+    centre = 0.5 * (rear + front)
+    hl, hw = p[P_CAR_HL], p[P_CAR_HW]
+    reach = 0.5 * (front - rear) + hl + 1.0
+    for j in range(1, veh.shape[1]):
+        if veh[b, j, V_ACTIVE] == 0.0:
+            continue
+        xj, yj = veh[b, j, V_X], veh[b, j, V_Y]
+        if abs(xj - centre) > reach + p[P_NEAR_COLL]:
+            continue
+        if hi > yj - hw and lo < yj + hw:
+            gap = (xj - hl - front) if xj > centre else (rear - xj - hl)
+            if gap < p[P_NEAR_COLL]:
+                ego[b, E_NEAR] = 1.0
+        if abs(xj - centre) > reach:
+            continue
+        if boxes_overlap(tx, ty, tpsi, thl, thw, xj, yj, 0.0, hl, hw) or boxes_overlap(
+            lx, ly, lpsi, lhl, lhw, xj, yj, 0.0, hl, hw
+        ):
+            ego[b, E_COLL] = 1.0
+            ego[b, E_COLL_WITH] = j
+            ego[b, E_DONE] = 1.0
+            return
 
 
 @njit(cache=True)
@@ -167,118 +250,21 @@ def advance(
 
     The ego's commands (setpoint lane, IDM or fixed acceleration) must already be written
     into ``ego``. Writes collision, near-collision and lane-change flags back into ``ego``.
+    Each integration step runs the five phases in order; a collision ends the row's interval.
     """
-    n = veh.shape[1]
-    dt = p[P_DT]
     nsub = int(p[P_NSUB])
-    acc = np.empty(n)
+    acc = np.empty(veh.shape[1])
     for r in range(rows.shape[0]):
         b = rows[r]
         ego[b, E_NEAR] = 0.0
         for _ in range(nsub):
             if ego[b, E_DONE] != 0.0:
                 break
-            rear, front, lo, hi = ego_extent(veh, ego, b, p)
-            # Accelerations of everyone from the same snapshot.
-            for j in range(1, n):
-                if veh[b, j, V_ACTIVE] == 0.0:
-                    continue
-                d = veh[b, j, V_DIR]
-                v0, ptr = trajectory_speed(
-                    starts[b, j], speeds[b, j], d * veh[b, j, V_X], int(veh[b, j, V_PTR]), p[P_RAMP]
-                )
-                veh[b, j, V_PTR] = ptr
-                veh[b, j, V_V0] = v0
-                found, gap, v_l = _car_leader(veh, b, j, rear, front, lo, hi, p)
-                v = veh[b, j, V_V]
-                acc[j] = car_idm(v, v0, gap, v - v_l, found, p)
-            if ego[b, E_IDM] != 0.0:
-                acc[0] = _ego_idm(veh, ego, b, rear, front, lo, hi, p)
-            else:
-                acc[0] = max(ego[b, E_ACMD], p[P_AMIN])
-
-            # Lateral control of the ego, on the pre-step state.
-            v_e = veh[b, 0, V_V]
-            psi1 = veh[b, 0, V_PSI]
-            steer = ego[b, E_STEER]
-            _, yf = front_axle(veh, b, p)
-            y_set = ego[b, E_SET] * p[P_LANE_W]
-            k_int = integral_gain(v_e, p[P_KI], p[P_KI_EXP], p[P_KI_VREF], p[P_KI_VMIN])
-            far = max(p[P_FAR_MIN], p[P_FAR_T] * v_e)
-            rate = two_point_steer_rate(
-                yf, psi1, v_e, steer, y_set, p[P_L1], p[P_KF], p[P_KN], k_int, p[P_NEAR_PT], far
-            )
-            rate = min(max(rate, -p[P_MAX_RATE]), p[P_MAX_RATE])
-            steer = min(max(steer + rate * dt, -p[P_MAX_STEER]), p[P_MAX_STEER])
-            ego[b, E_STEER] = steer
-
-            # Integrate: speeds first (clipped), then positions with the mean speed.
-            for j in range(n):
-                if veh[b, j, V_ACTIVE] == 0.0:
-                    continue
-                v = veh[b, j, V_V]
-                v_new = max(v + acc[j] * dt, 0.0)
-                if j == 0:
-                    v_new = min(v_new, p[P_VMAX])
-                veh[b, j, V_ACC] = (v_new - v) / dt
-                veh[b, j, V_V] = v_new
-                v_mid = 0.5 * (v + v_new)
-                if j == 0:
-                    x, y, p1, p2 = semitrailer_step(
-                        veh[b, 0, V_X],
-                        veh[b, 0, V_Y],
-                        psi1,
-                        ego[b, E_PSI2],
-                        v_mid,
-                        steer,
-                        p[P_L1],
-                        p[P_L2],
-                        dt,
-                    )
-                    veh[b, 0, V_X], veh[b, 0, V_Y], veh[b, 0, V_PSI] = x, y, p1
-                    ego[b, E_PSI2] = p2
-                else:
-                    # Cars keep their lanes: a bicycle with zero steering.
-                    x, y, _ = bicycle_step(
-                        veh[b, j, V_X], veh[b, j, V_Y], veh[b, j, V_PSI], v_mid, 0.0, 1.0, dt
-                    )
-                    veh[b, j, V_X], veh[b, j, V_Y] = x, y
-            ego[b, E_TIME] += dt
-            ego[b, E_DIST] = veh[b, 0, V_X] - ego[b, E_X0]
-
-            # Lane-change completion (SPEC §1): front-axle error and tractor heading.
-            _, yf = front_axle(veh, b, p)
-            ego[b, E_LANE] = lane_of(yf, p)
-            if ego[b, E_LC] != 0.0:
-                if abs(yf - y_set) < p[P_DONE_LAT] and abs(veh[b, 0, V_PSI]) < p[P_DONE_HEAD]:
-                    ego[b, E_LC] = 0.0
-
-            # Collisions (oriented boxes) and near collisions (bumper gaps).
-            rear, front, lo, hi = ego_extent(veh, ego, b, p)
-            tx, ty, tpsi, thl, thw = tractor_box(veh, b, p)
-            lx, ly, lpsi, lhl, lhw = trailer_box(veh, ego, b, p)
-            centre = 0.5 * (rear + front)
-            hl, hw = p[P_CAR_HL], p[P_CAR_HW]
-            reach = 0.5 * (front - rear) + hl + 1.0
-            for j in range(1, n):
-                if veh[b, j, V_ACTIVE] == 0.0:
-                    continue
-                xj, yj = veh[b, j, V_X], veh[b, j, V_Y]
-                if abs(xj - centre) > reach + p[P_NEAR_COLL]:
-                    continue
-                if hi > yj - hw and lo < yj + hw:
-                    gap = (xj - hl - front) if xj > centre else (rear - xj - hl)
-                    if gap < p[P_NEAR_COLL]:
-                        ego[b, E_NEAR] = 1.0
-                if abs(xj - centre) > reach:
-                    continue
-                if boxes_overlap(tx, ty, tpsi, thl, thw, xj, yj, 0.0, hl, hw) or boxes_overlap(
-                    lx, ly, lpsi, lhl, lhw, xj, yj, 0.0, hl, hw
-                ):
-                    ego[b, E_COLL] = 1.0
-                    ego[b, E_COLL_WITH] = j
-                    ego[b, E_DONE] = 1.0
-                    break
+            _accelerations(veh, ego, starts, speeds, b, p, acc)
+            steer = _steer(veh, ego, b, p)
+            _integrate(veh, ego, b, acc, steer, p)
+            _lane_change_progress(veh, ego, b, p)
+            _contacts(veh, ego, b, p)
         ego[b, E_NEAR_COUNT] += ego[b, E_NEAR]
 
 
@@ -293,7 +279,8 @@ def command(
 ) -> None:
     """Apply one decision per row: setpoint change (±1, 0), and IDM or a fixed acceleration.
 
-    A setpoint outside the road ends the episode at once as off-road (SPEC §4 D).
+    A setpoint outside the road ends the episode at once as off-road (docs/simulator.md,
+    "Episode semantics").
     """
     n_lanes = int(p[P_NLANES])
     for r in range(rows.shape[0]):
@@ -314,7 +301,7 @@ def command(
 def observe(
     veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray, out: np.ndarray
 ) -> None:
-    """Write the 27-float observation of SPEC §4 for each row into ``out``."""
+    """Write each row's observation into ``out`` (layout ``OBS_*``; docs/environments.md)."""
     n = veh.shape[1]
     n_lanes = int(p[P_NLANES])
     ds_max, dv_max = p[P_OBS_DS], p[P_OBS_DV]
@@ -330,9 +317,9 @@ def observe(
         # offsets stay relative to the front-axle lane (docs/environments.md, "Observation").
         flag_lane = int(ego[b, E_SET]) if p[P_OBS_SETPOINT] != 0.0 else lane
         v_e = veh[b, 0, V_V]
-        out[r, 0] = v_e / p[P_VMAX]
-        out[r, 1] = 1.0 if flag_lane + 1 < n_lanes else 0.0
-        out[r, 2] = 1.0 if flag_lane > 0 else 0.0
+        out[r, O_SPEED] = v_e / p[P_VMAX]
+        out[r, O_LEFT] = 1.0 if flag_lane + 1 < n_lanes else 0.0
+        out[r, O_RIGHT] = 1.0 if flag_lane > 0 else 0.0
         m = 0
         for j in range(1, n):
             if veh[b, j, V_ACTIVE] != 0.0:
@@ -347,17 +334,76 @@ def observe(
                 dist[k + 1], order[k + 1] = dist[k], order[k]
                 k -= 1
             dist[k + 1], order[k + 1] = key_d, key_j
-        for i in range(N_OBS_VEHICLES):
-            o = 3 + 3 * i
+        for i in range(OBS_VEHICLES):
+            o = obs_slot(i)
             if i < m:
                 j = order[i]
                 ds = (veh[b, j, V_X] - centre) / ds_max
-                out[r, o] = min(max(ds, -1.0), 1.0)
-                out[r, o + 1] = (veh[b, j, V_DIR] * veh[b, j, V_V] - v_e) / dv_max
+                out[r, o + O_DS] = min(max(ds, -1.0), 1.0)
+                out[r, o + O_DV] = (veh[b, j, V_DIR] * veh[b, j, V_V] - v_e) / dv_max
                 off = 0.5 * (veh[b, j, V_LANE] - lane)
-                out[r, o + 2] = min(max(off, -1.0), 1.0)
+                out[r, o + O_OFFSET] = min(max(off, -1.0), 1.0)
             else:
-                out[r, o], out[r, o + 1], out[r, o + 2] = -1.0, 0.0, 0.0
+                out[r, o + O_DS], out[r, o + O_DV], out[r, o + O_OFFSET] = -1.0, 0.0, 0.0
+
+
+class EgoStatus(NamedTuple):
+    """The ego's status in one episode, after the last decision: a typed view of the state."""
+
+    done: bool
+    """The episode ended in the simulator: a collision or an off-road press."""
+    collided: bool
+    off_road: bool
+    """A lane change off the road was pressed."""
+    near_collision: bool
+    """A near collision during the last decision interval."""
+    near_collisions: int
+    """Decision intervals with a near collision so far [-]."""
+    collided_with: int
+    """Vehicle slot of the collision partner (see :meth:`BatchedSim.vehicle`), or -1."""
+    lane: int
+    """Lane of the tractor's front axle."""
+    setpoint_lane: int
+    """Lane the lateral controller steers to."""
+    changing_lane: bool
+    """A lane change is not complete yet."""
+    time: float
+    """[s]"""
+    distance: float
+    """Distance driven [m]."""
+    speed: float
+    """[m/s]"""
+
+
+class EgoPose(NamedTuple):
+    """Where the ego's two bodies are, as :meth:`BatchedSim.pose` reads it."""
+
+    x: float
+    """Longitudinal position of the tractor's rear axle (the kingpin) [m]."""
+    y: float
+    """Lateral position of the tractor's rear axle [m]."""
+    heading: float
+    """Tractor heading ψ1 [rad]."""
+    trailer_heading: float
+    """Semitrailer heading ψ2 [rad]."""
+    steer: float
+    """Steering angle δ [rad]."""
+    front_axle_y: float
+    """Lateral position of the tractor's front axle [m]."""
+
+
+class VehicleStatus(NamedTuple):
+    """One surrounding car, as :meth:`BatchedSim.vehicle` reads it."""
+
+    x: float
+    """Longitudinal position of its centre [m]."""
+    y: float
+    """Lateral position [m]."""
+    speed: float
+    """[m/s], positive in its direction of travel."""
+    lane: int
+    oncoming: bool
+    active: bool
 
 
 @dataclass(frozen=True)
@@ -396,6 +442,7 @@ class BatchedSim:
     def __init__(self, params: SimParams, batch_size: int = 1) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is out of range: allowed >= 1")
+        ensure_fresh_cache()
         self.params = params
         self.batch_size = batch_size
         sc = params.scenario
@@ -475,6 +522,88 @@ class BatchedSim:
             out = np.empty((len(rows), OBS_SIZE), dtype=np.float32)
         observe(self.veh, self.ego, rows, self.p, out)
         return out
+
+    def episode_end(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(terminated, truncated)`` per row, after a decision.
+
+        A collision or an off-road press terminates. Reaching d_max, checked once per
+        decision, or the scenario's time limit truncates (docs/environments.md, "Episode end").
+        """
+        ego = self.ego[rows]
+        terminated = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
+        truncated = ~terminated & (
+            (ego[:, E_DIST] >= self.p[P_DMAX])
+            | (ego[:, E_TIME] >= self.params.scenario.max_duration - 1e-9)
+        )
+        return terminated, truncated
+
+    def status(self, row: int) -> EgoStatus:
+        """The ego's status in ``row``."""
+        # One conversion to Python floats: the env reads this every step.
+        e = self.ego[row].tolist()
+        collided = e[E_COLL] != 0.0
+        return EgoStatus(
+            done=e[E_DONE] != 0.0,
+            collided=collided,
+            off_road=e[E_OFF] != 0.0,
+            near_collision=e[E_NEAR] != 0.0,
+            near_collisions=int(e[E_NEAR_COUNT]),
+            collided_with=int(e[E_COLL_WITH]) if collided else -1,
+            lane=int(e[E_LANE]),
+            setpoint_lane=int(e[E_SET]),
+            changing_lane=e[E_LC] != 0.0,
+            time=e[E_TIME],
+            distance=e[E_DIST],
+            speed=float(self.veh[row, 0, V_V]),
+        )
+
+    def pose(self, row: int) -> EgoPose:
+        """The ego's pose in ``row``."""
+        v, e = self.veh[row, 0], self.ego[row]
+        _, yf = front_axle(self.veh, row, self.p)
+        return EgoPose(
+            x=float(v[V_X]),
+            y=float(v[V_Y]),
+            heading=float(v[V_PSI]),
+            trailer_heading=float(e[E_PSI2]),
+            steer=float(e[E_STEER]),
+            front_axle_y=float(yf),
+        )
+
+    def ego_centre(self, row: int) -> float:
+        """Longitudinal centre of the ego's two bodies in ``row`` [m]."""
+        rear, front, _, _ = ego_extent(self.veh, self.ego, row, self.p)
+        return float(0.5 * (rear + front))
+
+    def outcomes(self) -> dict[str, np.ndarray]:
+        """Every row's end state, as arrays (copies) over the whole batch.
+
+        Returns:
+            ``distance`` [m], ``time`` [s], ``collided``, ``off_road`` and
+            ``near_collisions`` [-].
+        """
+        e = self.ego
+        return {
+            "distance": e[:, E_DIST].copy(),
+            "time": e[:, E_TIME].copy(),
+            "collided": e[:, E_COLL] != 0.0,
+            "off_road": e[:, E_OFF] != 0.0,
+            "near_collisions": e[:, E_NEAR_COUNT].copy(),
+        }
+
+    def vehicle(self, row: int, slot: int) -> VehicleStatus:
+        """Surrounding car ``slot`` (1 .. n_slots - 1) of ``row``."""
+        if not 1 <= slot < self.n_slots:
+            raise ValueError(f"slot={slot!r} is out of range: allowed 1..{self.n_slots - 1}")
+        v = self.veh[row, slot]
+        return VehicleStatus(
+            x=float(v[V_X]),
+            y=float(v[V_Y]),
+            speed=float(v[V_V]),
+            lane=int(v[V_LANE]),
+            oncoming=bool(v[V_DIR] < 0.0),
+            active=bool(v[V_ACTIVE] != 0.0),
+        )
 
     def mobil(self, rows: np.ndarray) -> np.ndarray:
         """MOBIL's lateral command per row: +1 left, -1 right, 0 stay."""

@@ -45,7 +45,8 @@ def idm_acceleration(
         free = -1e9
     if has_leader:
         if gap <= 0.0:
-            # Overlapping bodies (SPEC §1 D): full brake, whatever the free-road term says.
+            # Overlapping bodies: full brake, whatever the free-road term says
+            # (docs/simulator.md, "Longitudinal model: IDM").
             return a_min
         s_star = d0 + max(0.0, v * T + v * dv / (2.0 * math.sqrt(a * b)))
         acc = a * (free - (s_star / gap) ** 2)

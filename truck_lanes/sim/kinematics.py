@@ -1,7 +1,8 @@
 """Kinematic vehicle models: the bicycle model (cars) and the tractor–semitrailer (ego).
 
 Both take the speed of the (tractor) rear axle and a steering angle and advance one
-integration step. The semitrailer's kingpin sits on the tractor's rear axle (SPEC §1).
+integration step. The semitrailer's kingpin sits on the tractor's rear axle
+(docs/simulator.md, "Vehicles and geometry").
 """
 
 from __future__ import annotations

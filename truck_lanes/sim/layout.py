@@ -7,18 +7,20 @@ one compiled kernel call advances all of them:
   is its centre; for the ego it is the tractor's rear axle (the kingpin).
 - ``ego[B, E_COLS]``: ego-only and episode-level state.
 
-Parameters are packed once into a float64 vector ``p`` (indices ``P_*``).
+Parameters are packed once into a float64 vector ``p`` (indices ``P_*``). The observation's
+layout (``OBS_*``) lives here too. The driver models' searches over this state (leaders,
+followers) are in :mod:`truck_lanes.sim.leaders`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
 
 from truck_lanes.sim.geometry import box_x_extent, box_y_extent
-from truck_lanes.sim.idm import idm_acceleration
 from truck_lanes.sim.params import SimParams
 
 # Vehicle columns.
@@ -46,77 +48,98 @@ V_COLS = 10
 ) = range(16)
 E_COLS = 16
 
-# Packed parameters.
-(
-    P_D0,
-    P_T,
-    P_A,
-    P_B,
-    P_DELTA,
-    P_AMIN,
-    P_VMAX,
-    P_LANE_W,
-    P_NLANES,
-    P_L1,
-    P_L2,
-    P_TR_FRONT,
-    P_TR_REAR,
-    P_TL_FRONT,
-    P_TL_REAR,
-    P_TRUCK_HW,
-    P_CAR_HL,
-    P_CAR_HW,
-    P_KF,
-    P_KN,
-    P_KI,
-    P_KI_EXP,
-    P_KI_VREF,
-    P_KI_VMIN,
-    P_NEAR_PT,
-    P_FAR_T,
-    P_FAR_MIN,
-    P_MAX_STEER,
-    P_MAX_RATE,
-    P_DONE_LAT,
-    P_DONE_HEAD,
-    P_DT,
-    P_NSUB,
-    P_NEAR_COLL,
-    P_RAMP,
-    P_POLITE,
-    P_ATH,
-    P_BSAFE,
-    P_OBS_DS,
-    P_OBS_DV,
-    P_DMAX,
-    P_OBS_SETPOINT,
-) = range(42)
-P_COLS = 42
+# Packed parameters: each index is declared once, with the value it packs, so the order,
+# the count and pack_params cannot drift apart.
+_PACKED: list[Callable[[SimParams], float]] = []
+
+
+def _packed(value: Callable[[SimParams], float]) -> int:
+    """Reserve the next index of the packed vector for ``value(params)``."""
+    _PACKED.append(value)
+    return len(_PACKED) - 1
+
+
+P_D0 = _packed(lambda s: s.idm.d0)
+P_T = _packed(lambda s: s.idm.T)
+P_A = _packed(lambda s: s.idm.a)
+P_B = _packed(lambda s: s.idm.b)
+P_DELTA = _packed(lambda s: s.idm.delta)
+P_AMIN = _packed(lambda s: s.idm.a_min)
+P_VMAX = _packed(lambda s: s.scenario.ego_max_speed)
+P_LANE_W = _packed(lambda s: s.scenario.lane_width)
+P_NLANES = _packed(lambda s: s.scenario.n_lanes)
+P_L1 = _packed(lambda s: s.truck.wheelbase)
+P_L2 = _packed(lambda s: s.truck.trailer_wheelbase)
+P_TR_FRONT = _packed(lambda s: s.truck.wheelbase + s.truck.front_overhang)
+P_TR_REAR = _packed(lambda s: s.truck.rear_overhang)
+P_TL_FRONT = _packed(lambda s: s.truck.trailer_front)
+P_TL_REAR = _packed(lambda s: s.truck.trailer_rear)
+P_TRUCK_HW = _packed(lambda s: s.truck.width / 2)
+P_CAR_HL = _packed(lambda s: s.car.length / 2)
+P_CAR_HW = _packed(lambda s: s.car.width / 2)
+P_KF = _packed(lambda s: s.lateral.k_far)
+P_KN = _packed(lambda s: s.lateral.k_near)
+P_KI = _packed(lambda s: s.lateral.k_int_ref)
+P_KI_EXP = _packed(lambda s: s.lateral.k_int_exponent)
+P_KI_VREF = _packed(lambda s: s.lateral.v_ref)
+P_KI_VMIN = _packed(lambda s: s.lateral.v_sched_min)
+P_NEAR_PT = _packed(lambda s: s.lateral.near_distance)
+P_FAR_T = _packed(lambda s: s.lateral.far_time)
+P_FAR_MIN = _packed(lambda s: s.lateral.far_min)
+P_MAX_STEER = _packed(lambda s: s.lateral.max_steer)
+P_MAX_RATE = _packed(lambda s: s.lateral.max_steer_rate)
+P_DONE_LAT = _packed(lambda s: s.lateral.done_lateral_error)
+P_DONE_HEAD = _packed(lambda s: s.lateral.done_heading_error)
+P_DT = _packed(lambda s: s.dt)
+P_NSUB = _packed(lambda s: s.substeps)
+P_NEAR_COLL = _packed(lambda s: s.near_distance)
+P_RAMP = _packed(lambda s: s.traffic.ramp_length)
+P_POLITE = _packed(lambda s: s.mobil.politeness)
+P_ATH = _packed(lambda s: s.mobil.a_th)
+P_BSAFE = _packed(lambda s: s.mobil.b_safe)
+P_OBS_DS = _packed(lambda s: s.obs_range)
+P_OBS_DV = _packed(lambda s: s.obs_speed)
+P_DMAX = _packed(lambda s: s.scenario.d_max)
+P_OBS_SETPOINT = _packed(lambda s: 1.0 if s.obs_lane_flags == "setpoint" else 0.0)
+P_COLS = len(_PACKED)
 
 
 def pack_params(params: SimParams) -> np.ndarray:
-    """Pack the parameters the kernels need into one float64 vector."""
-    p = np.zeros(P_COLS)
-    i, s, lat, tr, car = params.idm, params.scenario, params.lateral, params.truck, params.car
-    p[P_D0], p[P_T], p[P_A], p[P_B], p[P_DELTA], p[P_AMIN] = i.d0, i.T, i.a, i.b, i.delta, i.a_min
-    p[P_VMAX], p[P_LANE_W], p[P_NLANES] = s.ego_max_speed, s.lane_width, s.n_lanes
-    p[P_L1], p[P_L2] = tr.wheelbase, tr.trailer_wheelbase
-    p[P_TR_FRONT], p[P_TR_REAR] = tr.wheelbase + tr.front_overhang, tr.rear_overhang
-    p[P_TL_FRONT], p[P_TL_REAR] = tr.trailer_front, tr.trailer_rear
-    p[P_TRUCK_HW], p[P_CAR_HL], p[P_CAR_HW] = tr.width / 2, car.length / 2, car.width / 2
-    p[P_KF], p[P_KN] = lat.k_far, lat.k_near
-    p[P_KI], p[P_KI_EXP] = lat.k_int_ref, lat.k_int_exponent
-    p[P_KI_VREF], p[P_KI_VMIN] = lat.v_ref, lat.v_sched_min
-    p[P_NEAR_PT], p[P_FAR_T], p[P_FAR_MIN] = lat.near_distance, lat.far_time, lat.far_min
-    p[P_MAX_STEER], p[P_MAX_RATE] = lat.max_steer, lat.max_steer_rate
-    p[P_DONE_LAT], p[P_DONE_HEAD] = lat.done_lateral_error, lat.done_heading_error
-    p[P_DT], p[P_NSUB], p[P_NEAR_COLL] = params.dt, params.substeps, params.near_distance
-    p[P_RAMP] = params.traffic.ramp_length
-    m = params.mobil
-    p[P_POLITE], p[P_ATH], p[P_BSAFE] = m.politeness, m.a_th, m.b_safe
-    p[P_OBS_DS], p[P_OBS_DV], p[P_DMAX] = params.obs_range, params.obs_speed, s.d_max
-    p[P_OBS_SETPOINT] = 1.0 if params.obs_lane_flags == "setpoint" else 0.0
-    return p
+    """Pack the parameters the kernels need into one float64 vector (indices ``P_*``)."""
+    return np.array([value(params) for value in _PACKED], dtype=np.float64)
+
+
+# Observation layout: the ego's inputs s1..s3, then one slot of three per vehicle, nearest
+# first (docs/environments.md, "Observation"). The observe kernel writes it; the env's Box
+# and the CNN's slices read it from here.
+OBS_EGO = 3
+"""Ego inputs at the start of the observation: speed, lane left, lane right."""
+OBS_VEHICLES = 8
+"""Vehicle slots of the observation."""
+OBS_PER_VEHICLE = 3
+"""Inputs per vehicle slot: Δs, Δv, lane offset."""
+OBS_SIZE = OBS_EGO + OBS_VEHICLES * OBS_PER_VEHICLE
+O_SPEED, O_LEFT, O_RIGHT = range(OBS_EGO)
+"""Indices of the ego inputs."""
+O_DS, O_DV, O_OFFSET = range(OBS_PER_VEHICLE)
+"""Offsets of the inputs within a vehicle slot."""
+OBS_EGO_BOUNDS = ((0.0, 1.0), (0.0, 1.0), (0.0, 1.0))
+"""(low, high) of each ego input: speed / v_max, and the two lane flags."""
+OBS_VEHICLE_BOUNDS = ((-1.0, 1.0), (-2.0, 2.0), (-1.0, 1.0))
+"""(low, high) of each vehicle input: clipped Δs / Δs_max, Δv / v_max (oncoming cars reach
+-2), lane offset clipped to ±1."""
+
+
+@njit(cache=True)
+def obs_slot(i: int) -> int:
+    """Index of the first input (Δs) of vehicle slot ``i``."""
+    return OBS_EGO + OBS_PER_VEHICLE * i
+
+
+def obs_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` of every observation entry, float32."""
+    bounds = np.array(OBS_EGO_BOUNDS + OBS_VEHICLE_BOUNDS * OBS_VEHICLES, dtype=np.float32)
+    return bounds[:, 0].copy(), bounds[:, 1].copy()
 
 
 @njit(cache=True)
@@ -183,43 +206,3 @@ def overlaps_lane(lo: float, hi: float, lane: int, p: np.ndarray) -> bool:
     """Whether the lateral interval ``[lo, hi]`` reaches into lane ``lane``."""
     w = p[P_LANE_W]
     return hi > (lane - 0.5) * w and lo < (lane + 0.5) * w
-
-
-@njit(cache=True)
-def car_idm(v: float, v0: float, gap: float, dv: float, has_leader: bool, p: np.ndarray) -> float:
-    """IDM acceleration with the packed parameters [m/s²]."""
-    return idm_acceleration(
-        v, v0, gap, dv, has_leader, p[P_D0], p[P_T], p[P_A], p[P_B], p[P_DELTA], p[P_AMIN]
-    )
-
-
-@njit(cache=True)
-def neighbour_in_lane(
-    veh: np.ndarray, b: int, lane: int, x_ref: float, ahead: bool, skip: int
-) -> int:
-    """Nearest same-direction car (dir +1) ahead of / behind ``x_ref`` in ``lane``, or -1.
-
-    Used for the ego's leaders and MOBIL's followers; ``skip`` excludes one slot.
-    """
-    best, best_d = -1, 1e18
-    for j in range(1, veh.shape[1]):
-        if j == skip or veh[b, j, V_ACTIVE] == 0.0 or veh[b, j, V_DIR] < 0.0:
-            continue
-        if int(veh[b, j, V_LANE]) != lane:
-            continue
-        d = veh[b, j, V_X] - x_ref if ahead else x_ref - veh[b, j, V_X]
-        if 0.0 < d < best_d:
-            best, best_d = j, d
-    return best
-
-
-@njit(cache=True)
-def ego_idm_towards(
-    veh: np.ndarray, b: int, leader: int, ego_front: float, v0: float, p: np.ndarray
-) -> float:
-    """Ego IDM acceleration towards car ``leader`` (or the free road if -1) [m/s²]."""
-    v = veh[b, 0, V_V]
-    if leader < 0:
-        return car_idm(v, v0, 0.0, 0.0, False, p)
-    gap = veh[b, leader, V_X] - p[P_CAR_HL] - ego_front
-    return car_idm(v, v0, gap, v - veh[b, leader, V_V], True, p)

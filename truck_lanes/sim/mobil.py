@@ -1,8 +1,8 @@
 """MOBIL lane-change decisions (Kesting, Treiber & Helbing 2007) for the ego.
 
-Decides at the decision rate, and only while no lane change is in progress (SPEC §5). The
-accelerations are IDM predictions for the ego (a_e), the new follower (a_n) and the old
-follower (a_o), before (plain) and after (tilde) the change.
+Decides at the decision rate, and only while no lane change is in progress (docs/simulator.md,
+"MOBIL"). The accelerations are IDM predictions for the ego (a_e), the new follower (a_n) and
+the old follower (a_o), before (plain) and after (tilde) the change.
 """
 
 from __future__ import annotations
@@ -25,11 +25,9 @@ from truck_lanes.sim.layout import (
     V_V,
     V_V0,
     V_X,
-    car_idm,
     ego_extent,
-    ego_idm_towards,
-    neighbour_in_lane,
 )
+from truck_lanes.sim.leaders import car_idm, ego_idm_towards, neighbour_in_lane
 
 
 @njit(cache=True)

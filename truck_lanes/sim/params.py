@@ -1,7 +1,7 @@
 """Parameters of the traffic simulation, as frozen dataclasses with units.
 
-Every value the paper leaves open (SPEC "D" choices) is a field here, never a literal buried in
-code. A truck differs from a car only by its :class:`BodyParams` instance.
+Every value the paper leaves open (a "D" choice of docs/simulator.md) is a field here, never a
+literal buried in code. A truck differs from a car only by its :class:`BodyParams` instance.
 """
 
 from __future__ import annotations
@@ -183,7 +183,10 @@ class BodyParams:
 
 
 def truck_body() -> BodyParams:
-    """Truck-semitrailer of SPEC §1: 16.5 m, hitch on the tractor's rear axle."""
+    """The truck-semitrailer: 16.5 m, hitch on the tractor's rear axle.
+
+    See docs/simulator.md, "Vehicles and geometry".
+    """
     return BodyParams(
         wheelbase=3.8,
         front_overhang=1.4,
@@ -196,7 +199,7 @@ def truck_body() -> BodyParams:
 
 
 def car_body() -> BodyParams:
-    """Passenger car of SPEC §1: 4.8 m long, 1.8 m wide."""
+    """The passenger car: 4.8 m long, 1.8 m wide (docs/simulator.md, "Vehicles and geometry")."""
     return BodyParams(wheelbase=2.8, front_overhang=1.0, rear_overhang=1.0, width=1.8)
 
 
@@ -251,7 +254,10 @@ class LateralParams:
 
 @dataclass(frozen=True)
 class TrafficParams:
-    """Speed trajectories of the surrounding cars (SPEC §2)."""
+    """Speed trajectories of the surrounding cars.
+
+    See docs/simulator.md, "Desired-speed trajectories".
+    """
 
     slow_range: tuple[float, float] = (16.7, 23.6)
     """Desired-speed range of cars that start ahead of the ego [m/s]."""
@@ -271,9 +277,13 @@ class TrafficParams:
         _check(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
 
 
+SCENARIO_KINDS = ("highway", "overtake")
+"""The scenarios the simulator can draw; ``truck_lanes.envs.SCENARIOS`` names them."""
+
+
 @dataclass(frozen=True)
 class ScenarioParams:
-    """Initial state and episode end of one scenario (SPEC §3).
+    """Initial state and episode end of one scenario (docs/simulator.md, "Scenarios").
 
     ``kind`` is ``"highway"`` (3 lanes, one direction, 8 cars in a 200 m window) or
     ``"overtake"`` (a right lane plus an oncoming left lane, one slow car ahead, two oncoming).
@@ -313,7 +323,10 @@ class ScenarioParams:
     def __post_init__(self) -> None:
         check_types(self, "scenario")
         _check(
-            self.kind in ("highway", "overtake"), "scenario.kind", "'highway'|'overtake'", self.kind
+            self.kind in SCENARIO_KINDS,
+            "scenario.kind",
+            " | ".join(repr(k) for k in SCENARIO_KINDS),
+            self.kind,
         )
         _check(1 <= self.n_lanes <= 8, "scenario.n_lanes", "1..8", self.n_lanes)
         for name in ("lane_width", "window", "reject_decel", "ego_max_speed"):
@@ -354,7 +367,10 @@ def highway_scenario(**overrides: Any) -> ScenarioParams:
 
 
 def overtake_scenario(**overrides: Any) -> ScenarioParams:
-    """The paper's overtaking case (TruckOvertake-v0); d_max = 1,200 m (SPEC §3, D)."""
+    """The paper's overtaking case (TruckOvertake-v0); d_max = 1,200 m.
+
+    See docs/simulator.md, "Scenarios".
+    """
     base = ScenarioParams(
         kind="overtake", n_lanes=2, ego_lane=0, n_cars=3, d_max=1200.0, max_duration=300.0
     )
@@ -381,7 +397,7 @@ class SimParams:
     truck: BodyParams = field(default_factory=truck_body)
     car: BodyParams = field(default_factory=car_body)
     dt: float = 0.1
-    """Integration step [s]; SPEC §1 asks for 0.1 s or finer."""
+    """Integration step [s]: 0.1 s or finer (docs/simulator.md, "Kinematics")."""
     decision_interval: float = 1.0
     """Agent decision interval Δt [s] (paper)."""
     near_distance: float = 4.8

@@ -1,4 +1,6 @@
-"""Initial states of the highway and overtaking cases (SPEC §3), with the rejection rule.
+"""Initial states of the highway and overtaking cases, with the rejection rule.
+
+See docs/simulator.md, "Scenarios".
 
 Every random number of an episode comes from the one generator passed in, so an episode is
 fully defined by the seed of that generator.
@@ -43,7 +45,9 @@ def _bumper_gap(x1: float, x2: float, len1: float, len2: float) -> float:
 
 
 def unavoidable(sc: Scenario, params: SimParams) -> bool:
-    """Rejection rule (SPEC §3 D): a faster same-lane follower cannot match its leader.
+    """Rejection rule: a faster same-lane follower cannot match its leader.
+
+    See docs/simulator.md, "Scenarios".
 
     ``gap < (v_f − v_l)² / (2·9) + d0`` for any same-lane, same-direction pair, ego included.
     """

@@ -1,4 +1,6 @@
-"""Position-indexed desired-speed trajectories of the surrounding cars (SPEC §2).
+"""Position-indexed desired-speed trajectories of the surrounding cars.
+
+See docs/simulator.md, "Desired-speed trajectories".
 
 A trajectory is piecewise constant over the distance a car travels, with a new uniform draw
 from its class range every U(50, 250) m and each step applied as a linear ramp over 20 m.
