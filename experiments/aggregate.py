@@ -1,689 +1,88 @@
-"""Aggregate the runs' evaluations.csv files into the paper's Table II and Figs. 4-9.
+"""The one command that regenerates every result from the run directories.
 
 Usage (from the repository root)::
 
-    python experiments/aggregate.py [RUN_ROOTS ...] --out results/ [--update-docs docs/results.md]
+    python -m experiments.aggregate [RUN_ROOTS ...] [--out results] [--docs docs/results.md]
 
-Every run directory (a folder with an ``evaluations.csv``, docs/CONTRACTS.md) below the roots is
-read into one long DataFrame, one row per evaluation: ``env, agent, net, seed, timesteps,
-<metrics...>, run_dir``. The default roots are ``results/runs``, ``multirun`` and ``outputs``
-of the repository. From it the script writes, under ``--out``:
+Every run directory (a folder with an ``evaluations.csv``, docs/CONTRACTS.md) below the roots
+(default: ``results/runs``) is read into one long DataFrame (:mod:`experiments.loading`). From
+it, under ``--out``:
 
-- ``table2.md`` / ``table2.csv``: the paper's Table II. Per variant: the mean ± sample std over
-  seeds of each seed's *final* evaluation, the number of seeds and the min/max final timesteps
-  behind each cell, next to the paper's values (SPEC §8). A missing variant shows "–", n = 0.
-- ``evaluations_all.csv``: the long DataFrame itself.
-- ``figures/*.png``: learning curves (mean and a min–max or ±std band over seeds) of the
-  collision-free fraction and of p̃ (paper Figs. 4, 5, 8, 9), the final p̃ histograms of the CNN
-  agents (Fig. 6) and their action shares during training (Fig. 7).
+- ``table2.md`` / ``table2.csv``: the paper's Table II beside ours, with the seeds and the
+  steps behind each cell (:func:`experiments.tables.table2`);
+- ``late_training.md`` / ``.csv``: the last five evaluations of each seed beside its final one;
+- ``before_after.md`` / ``.csv``: envs 0.1 (``results/archive/v0.1/runs``) against 0.2 over the
+  same seeds;
+- ``dips.md`` / ``.csv`` and ``figures/target_update_dips.png``: when the collision-free dips
+  fall relative to the target-network updates (:mod:`experiments.dips`), for both versions;
+- ``evaluations_all.csv``, ``runs.md`` and ``figures/*.png`` (paper Figs. 4-9);
+- ``analysis/``: each shipped final model's failed evaluation episodes, replayed and classified
+  (:mod:`experiments.collision_analysis`), and their summary by pattern
+  (:mod:`experiments.failure_summary`). A model whose analysis is newer than the model is not
+  replayed again (``--force-analysis`` replays all, ``--no-analysis`` none).
 
-Runs of the ``smoke`` experiment are left out (``--exclude-experiment``). The same run found
-under two roots (e.g. ``multirun/`` and its copy in ``results/runs/``) counts once: the copy
-with the most evaluation steps wins, then the first root given. This script reads results
-only; the ``truck_lanes`` package never imports it.
+and the generated blocks of ``--docs`` (``table2``, ``late``, ``before_after``, ``dips``,
+``failures``; a block the document lacks is skipped). Runs of the ``smoke`` experiment are
+left out (``--exclude-experiment``).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-import re
 import sys
-import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import pandas as pd
-from run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_ROOTS = (REPO / "results" / "runs", REPO / "multirun", REPO / "outputs")
-"""Where runs are looked for when no root is given."""
-DEFAULT_EXCLUDED = ("smoke",)
-"""Experiments whose runs never enter the results (``experiment_name`` of the run config)."""
+from experiments import dips as dips_mod
+from experiments import figures, tables
+from experiments.loading import (
+    ARCHIVE_ROOT,
+    DEFAULT_EXCLUDED,
+    DEFAULT_ROOTS,
+    REPO,
+    RESULTS,
+    NoRunsError,
+    final_evaluations,
+    load_evaluations,
+)
 
-ID_COLUMNS = ("env", "agent", "net", "seed")
-VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {
-    "highway": (("agent1", "cnn"), ("agent2", "cnn"), ("agent1", "fcnn"), ("agent2", "fcnn")),
-    "overtake": (("agent1", "cnn"), ("agent2", "cnn")),
-}
-"""The variants of Table II per scenario, in the paper's row order."""
-
-PAPER_TABLE2: dict[tuple[str, str, str], tuple[float, float]] = {
-    ("highway", "agent1", "cnn"): (1.00, 1.01),
-    ("highway", "agent2", "cnn"): (1.00, 1.10),
-    ("highway", "agent1", "fcnn"): (0.98, 0.98),
-    ("highway", "agent2", "fcnn"): (0.86, 0.96),
-    ("overtake", "agent1", "cnn"): (1.00, 1.06),
-    ("overtake", "agent2", "cnn"): (1.00, 1.11),
-}
-"""Paper Table II (SPEC §8): (collision-free fraction, p̃) per (env, agent, net)."""
-
-PI_HIST_MAX = 1.5
-"""Upper edge of the p̃ histogram; the bins are ``linspace(0, PI_HIST_MAX, n + 1)``, the
-evaluation harness's ``PI_HIST_EDGES`` (docs/CONTRACTS.md)."""
-
-ENV_TITLES = {"highway": "Highway", "overtake": "Overtaking"}
-DASH = "–"
-TABLE_BEGIN = "<!-- table2:begin (generated by experiments/aggregate.py; do not edit) -->"
-TABLE_END = "<!-- table2:end -->"
-LATE_BEGIN = "<!-- late:begin (generated by experiments/aggregate.py; do not edit) -->"
-LATE_END = "<!-- late:end -->"
-LATE_K = 5
-"""Evaluations at the end of a run that :func:`late_training` summarises (5 = the last 200k
-steps at the paper's evaluation interval)."""
-
-FIGURES = {
-    "highway_collision_free.png": "collision-free episodes during training, highway (Fig. 4)",
-    "highway_performance_index.png": "performance index p̃ during training, highway (Fig. 5)",
-    "highway_pi_histogram.png": "final p̃ histograms of Agent1-CNN and Agent2-CNN (Fig. 6)",
-    "highway_action_shares.png": "action shares of Agent1-CNN and Agent2-CNN (Fig. 7)",
-    "overtake_collision_free.png": "collision-free episodes during training, overtaking (Fig. 8)",
-    "overtake_performance_index.png": "performance index p̃_o during training, overtaking (Fig. 9)",
-}
-"""The figures written under ``<out>/figures``, with what each shows (paper figure number in
-the order of the paper's source)."""
+DEFAULT_DOC = REPO / "docs" / "results.md"
+FIGURES = figures.FIGURES
+DIPS_FIGURE = "target_update_dips.png"
 
 
-class NoRunsError(FileNotFoundError):
-    """No ``evaluations.csv`` was found below the given roots."""
-
-
-def variant_label(agent: str, net: str) -> str:
-    """The paper's name of a variant, e.g. ``Agent1-CNN``."""
-    return f"{agent.capitalize()}-{net.upper()}"
-
-
-def load_evaluations(
-    roots: Sequence[Path], exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED
-) -> pd.DataFrame:
-    """Read every run's evaluations.csv below ``roots`` into one long DataFrame.
+def analyse_failures(data: pd.DataFrame, out: Path, *, force: bool = False) -> Path | None:
+    """Replay each final model's failed episodes into ``out`` and summarise them.
 
     Args:
-        roots: Folders searched recursively for run directories, in order of preference.
-        exclude_experiments: Runs whose config names one of these experiments are skipped
-            (by default the ``smoke`` test runs, which would otherwise count as seeds).
+        data: The long frame of the runs.
+        out: The analysis folder (``failures_<env>_<variant>_seed<k>.csv/.md``, ``summary.md``).
+        force: Replay also models whose analysis is newer than the model.
 
     Returns:
-        One row per evaluation, columns ``env, agent, net, seed, timesteps, <metrics...>,
-        run_dir``, sorted by variant, seed and timesteps. Repeated timesteps within a run (a
-        resumed run that evaluated a point twice) keep the last row.
-
-    Raises:
-        NoRunsError: If no run directory with a non-empty evaluations.csv is found.
+        The summary's path, or None when no run ships a final model.
     """
-    roots = [Path(r) for r in roots]
-    excluded = set(exclude_experiments)
-    chosen: dict[tuple[str, str, str, int], tuple[int, int, pd.DataFrame, Path]] = {}
-    for root_rank, root in enumerate(roots):
-        for run_dir in find_run_dirs([root]):
-            try:
-                info = read_run_info(run_dir)
-            except ValueError as err:
-                warnings.warn(f"skipping {run_dir}: {err}", stacklevel=2)
-                continue
-            if info.experiment in excluded:
-                continue
-            frame = pd.read_csv(run_dir / EVALUATIONS_CSV)
-            if frame.empty or "timesteps" not in frame.columns:
-                warnings.warn(f"skipping {run_dir}: no evaluation rows yet", stacklevel=2)
-                continue
-            frame = frame.drop_duplicates("timesteps", keep="last")
-            final = int(frame["timesteps"].max())
-            best = chosen.get(info.key)
-            # More evaluation steps first, then the earlier root (results/runs before multirun).
-            wins = best is None or (final, -root_rank) > (best[0], -best[1])
-            if best is not None:
-                used, ignored = (run_dir, best[3]) if wins else (best[3], run_dir)
-                warnings.warn(
-                    f"duplicate run {info.key}: using {used}, ignoring {ignored}", stacklevel=2
-                )
-            if wins:
-                for col, value in zip(ID_COLUMNS, info.key, strict=True):
-                    frame[col] = value
-                frame["run_dir"] = str(run_dir)
-                chosen[info.key] = (final, root_rank, frame, run_dir)
-    if not chosen:
-        where = ", ".join(str(r) for r in roots) or "(no roots given)"
-        raise NoRunsError(
-            f"no {EVALUATIONS_CSV} found under {where} (runs of the experiments "
-            f"{sorted(excluded)} are left out). Train first (docs/sweeps.md) or pass "
-            "the folders holding the run directories as arguments."
-        )
-    data = pd.concat([chosen[k][2] for k in sorted(chosen)], ignore_index=True)
-    metrics = [c for c in data.columns if c not in (*ID_COLUMNS, "timesteps", "run_dir")]
-    data = data[[*ID_COLUMNS, "timesteps", *metrics, "run_dir"]]
-    data["seed"] = data["seed"].astype(int)
-    data["timesteps"] = data["timesteps"].astype(np.int64)
-    return data.sort_values([*ID_COLUMNS, "timesteps"], ignore_index=True)
+    from experiments import collision_analysis, failure_summary
 
-
-def final_evaluations(data: pd.DataFrame) -> pd.DataFrame:
-    """Each run's last evaluation (the row with the most timesteps per env/agent/net/seed)."""
-    idx = data.groupby(list(ID_COLUMNS), sort=True)["timesteps"].idxmax()
-    return data.loc[idx.to_numpy()].reset_index(drop=True)
-
-
-def _mean_std(values: pd.Series) -> tuple[float, float]:
-    """Mean and sample std (ddof = 1; NaN below two values) of the non-missing values."""
-    values = values.dropna()
-    if values.empty:
-        return math.nan, math.nan
-    std = float(values.std(ddof=1)) if len(values) > 1 else math.nan
-    return float(values.mean()), std
-
-
-def table2(data: pd.DataFrame) -> pd.DataFrame:
-    """Build Table II: one row per (env, variant), ours next to the paper's.
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-
-    Returns:
-        Columns ``env, agent, net, variant, n_seeds, seeds, steps_min, steps_max,
-        collision_free_mean, collision_free_std, performance_index_mean,
-        performance_index_std, paper_collision_free, paper_performance_index``. Collision-free
-        values are fractions in [0, 1]; the std is over seeds of each seed's final evaluation.
-        Variants of :data:`VARIANTS` without runs get ``n_seeds = 0`` and NaN; variants that
-        are not in the paper's table (e.g. FCNN on overtaking) are appended when they have runs.
-    """
-    final = final_evaluations(data)
-    keys = [(env, a, n) for env, variants in VARIANTS.items() for a, n in variants]
-    extra = sorted(
-        {(str(e), str(a), str(n)) for e, a, n in final[["env", "agent", "net"]].itertuples(False)}
-        - set(keys)
-    )
-    rows: list[dict[str, Any]] = []
-    for env, agent, net in keys + extra:
-        cell = final[(final["env"] == env) & (final["agent"] == agent) & (final["net"] == net)]
-        cf_mean, cf_std = _mean_std(cell["collision_free"]) if len(cell) else (math.nan,) * 2
-        pi_mean, pi_std = _mean_std(cell["performance_index"]) if len(cell) else (math.nan,) * 2
-        paper = PAPER_TABLE2.get((env, agent, net), (math.nan, math.nan))
-        rows.append(
-            {
-                "env": env,
-                "agent": agent,
-                "net": net,
-                "variant": variant_label(agent, net),
-                "n_seeds": len(cell),
-                "seeds": " ".join(str(s) for s in sorted(cell["seed"])),
-                "steps_min": int(cell["timesteps"].min()) if len(cell) else pd.NA,
-                "steps_max": int(cell["timesteps"].max()) if len(cell) else pd.NA,
-                "collision_free_mean": cf_mean,
-                "collision_free_std": cf_std,
-                "performance_index_mean": pi_mean,
-                "performance_index_std": pi_std,
-                "paper_collision_free": paper[0],
-                "paper_performance_index": paper[1],
-            }
-        )
-    table = pd.DataFrame(rows)
-    for col in ("steps_min", "steps_max"):
-        table[col] = table[col].astype("Int64")
-    return table
-
-
-def late_training(data: pd.DataFrame, k: int = LATE_K) -> pd.DataFrame:
-    """How steady each variant is over its last ``k`` evaluations, beside the final one.
-
-    Per seed: the final collision-free fraction, the mean and the minimum of the last ``k``
-    evaluations' collision-free fractions, and the mean p̃ over them. Per variant: the mean
-    (± sample std) of those per-seed values, the worst single evaluation among them, and how
-    many seeds were collision-free in all of their last ``k`` evaluations, and the largest
-    spread (max − min) of those evaluations within one seed.
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-        k: Evaluations per seed; seeds with fewer are left out.
-
-    Returns:
-        One row per (env, agent, net) with such seeds.
-    """
-    rows: list[dict[str, Any]] = []
-    per_seed = []
-    for key, run in data.groupby(list(ID_COLUMNS), sort=True):
-        last = run.sort_values("timesteps").tail(k)
-        if len(last) < k:
+    out.mkdir(parents=True, exist_ok=True)
+    analysed = []
+    for row in final_evaluations(data).itertuples(index=False):
+        model = Path(str(row.run_dir)) / "final_model.zip"
+        if not model.is_file():
             continue
-        per_seed.append(
-            {
-                **dict(zip(ID_COLUMNS, key, strict=True)),
-                "final": float(last["collision_free"].iloc[-1]),
-                "mean": float(last["collision_free"].mean()),
-                "min": float(last["collision_free"].min()),
-                "spread": float(last["collision_free"].max() - last["collision_free"].min()),
-                "pi_mean": float(last["performance_index"].mean()),
-                "from_step": int(last["timesteps"].iloc[0]),
-                "to_step": int(last["timesteps"].iloc[-1]),
-            }
-        )
-    if not per_seed:
-        return pd.DataFrame()
-    seeds = pd.DataFrame(per_seed)
-    for (env, agent, net), cell in seeds.groupby(["env", "agent", "net"], sort=True):
-        mean, std = _mean_std(cell["mean"])
-        pi_mean, pi_std = _mean_std(cell["pi_mean"])
-        final_mean, final_std = _mean_std(cell["final"])
-        rows.append(
-            {
-                "env": env,
-                "agent": agent,
-                "net": net,
-                "variant": variant_label(str(agent), str(net)),
-                "n_seeds": len(cell),
-                "steps_from_min": int(cell["from_step"].min()),
-                "steps_to_max": int(cell["to_step"].max()),
-                "final_collision_free_mean": final_mean,
-                "final_collision_free_std": final_std,
-                "late_collision_free_mean": mean,
-                "late_collision_free_std": std,
-                "late_collision_free_worst": float(cell["min"].min()),
-                "late_performance_index_mean": pi_mean,
-                "late_performance_index_std": pi_std,
-                "seeds_collision_free_throughout": int((cell["min"] >= 1.0).sum()),
-                "late_collision_free_spread_max": float(cell["spread"].max()),
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-def late_training_markdown(late: pd.DataFrame, k: int = LATE_K) -> str:
-    """Render :func:`late_training` as a markdown table with a note."""
-    if late.empty:
-        return f"No run has {k} evaluations yet.\n"
-    head = [
-        "env",
-        "Variant",
-        "n",
-        "collision-free, final",
-        f"collision-free, mean of the last {k}",
-        f"worst of the last {k}",
-        f"seeds collision-free in all last {k}",
-        f"p̃, mean of the last {k}",
-        "largest spread within a seed",
-    ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in late.itertuples(index=False):
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    ENV_TITLES.get(str(r.env), str(r.env)),
-                    str(r.variant),
-                    str(r.n_seeds),
-                    _fmt_mean_std(
-                        r.final_collision_free_mean, r.final_collision_free_std, 100, 1, " %"
-                    ),
-                    _fmt_mean_std(
-                        r.late_collision_free_mean, r.late_collision_free_std, 100, 1, " %"
-                    ),
-                    f"{r.late_collision_free_worst * 100:.1f} %",
-                    f"{r.seeds_collision_free_throughout} of {r.n_seeds}",
-                    _fmt_mean_std(
-                        r.late_performance_index_mean, r.late_performance_index_std, 1, 3
-                    ),
-                    f"{r.late_collision_free_spread_max * 100:.1f} points",
-                ]
-            )
-            + " |"
-        )
-    note = (
-        f"\nPer seed, its last {k} evaluations, each on the 1,000 fixed evaluation episodes "
-        f"(at the paper's interval of 50k steps, the last {(k - 1) * 50}k steps of a run); then "
-        "mean ± sample std over seeds of the per-seed values, and the worst single evaluation "
-        f"of any seed. Seeds with fewer than {k} evaluations are left out. Generated by "
-        "`python experiments/aggregate.py`.\n"
-    )
-    return "\n".join(lines) + "\n" + note
-
-
-def _fmt_steps(lo: Any, hi: Any) -> str:
-    if pd.isna(lo):
-        return DASH
-
-    def short(x: int) -> str:
-        return f"{x / 1e6:.2f}M" if x >= 1_000_000 else f"{x / 1e3:.0f}k"
-
-    return short(int(lo)) if int(lo) == int(hi) else f"{short(int(lo))}–{short(int(hi))}"
-
-
-def _fmt_mean_std(mean: float, std: float, scale: float, digits: int, unit: str = "") -> str:
-    if math.isnan(mean):
-        return DASH
-    text = f"{mean * scale:.{digits}f}"
-    if not math.isnan(std):
-        text += f" ± {std * scale:.{digits}f}"
-    return text + unit
-
-
-def _fmt_paper(value: float, scale: float, digits: int, unit: str = "") -> str:
-    return DASH if math.isnan(value) else f"{value * scale:.{digits}f}{unit}"
-
-
-def table2_markdown(table: pd.DataFrame, n_runs: int) -> str:
-    """Render :func:`table2` in the paper's layout: highway and overtaking side by side.
-
-    Args:
-        table: The output of :func:`table2`.
-        n_runs: Number of run directories behind the table, quoted in the note.
-
-    Returns:
-        Markdown text (a table and a note on how the cells were computed).
-    """
-    envs = [e for e in VARIANTS if e in set(table["env"])] + sorted(
-        set(table["env"]) - set(VARIANTS)
-    )
-    variants: list[tuple[str, str]] = []
-    for agent, net in table[["agent", "net"]].itertuples(index=False):
-        if (agent, net) not in variants:
-            variants.append((agent, net))
-    head = ["Variant"]
-    for env in envs:
-        title = ENV_TITLES.get(env, env)
-        pi = "p̃_o" if env == "overtake" else "p̃"
-        head += [
-            f"{title}: collision-free (ours)",
-            "(paper)",
-            f"{title}: {pi} (ours)",
-            "(paper)",
-            "n",
-            "steps",
-        ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for agent, net in variants:
-        cells = [variant_label(agent, net)]
-        for env in envs:
-            sel = table[(table["env"] == env) & (table["agent"] == agent) & (table["net"] == net)]
-            if sel.empty:
-                cells += [DASH, DASH, DASH, DASH, "0", DASH]
-                continue
-            r = sel.iloc[0]
-            cells += [
-                _fmt_mean_std(r["collision_free_mean"], r["collision_free_std"], 100, 1, " %"),
-                _fmt_paper(r["paper_collision_free"], 100, 0, " %"),
-                _fmt_mean_std(r["performance_index_mean"], r["performance_index_std"], 1, 3),
-                _fmt_paper(r["paper_performance_index"], 1, 2),
-                str(int(r["n_seeds"])),
-                _fmt_steps(r["steps_min"], r["steps_max"]),
-            ]
-        lines.append("| " + " | ".join(cells) + " |")
-    note = (
-        "\nOurs: mean ± sample standard deviation over seeds of each seed's final evaluation; "
-        "n = number of seeds; steps = the min–max final "
-        "training step of those seeds. Paper: Table II of Hoel, Wolff & Laine (ITSC 2018). "
-        f'"{DASH}" = no runs (or not in the paper). Built from {n_runs} run directories by '
-        "`python experiments/aggregate.py`.\n"
-    )
-    return "\n".join(lines) + "\n" + note
-
-
-# --------------------------------------------------------------------------------------------
-# Figures
-
-
-def _pyplot() -> Any:
-    """Import matplotlib lazily, with a non-interactive backend."""
-    try:
-        import matplotlib
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise SystemExit(
-            "matplotlib is needed for the figures: pip install 'truck_lanes[experiments]'"
-        ) from err
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def curve_stats(data: pd.DataFrame, column: str) -> pd.DataFrame:
-    """Statistics over seeds of one metric at each evaluation step.
-
-    Args:
-        data: Rows of one variant (several seeds, possibly of different lengths).
-        column: The metric column.
-
-    Returns:
-        Indexed by ``timesteps``: ``mean, std, min, max, n`` over the seeds that reached that
-        step (std with ddof = 0, so a single seed gives a zero-width band).
-    """
-    grouped = data.groupby("timesteps")[column]
-    stats = grouped.agg(["mean", "min", "max", "count"]).rename(columns={"count": "n"})
-    stats["std"] = grouped.std(ddof=0)
-    return stats
-
-
-def _no_data(ax: Any, text: str = "no runs yet") -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
-
-
-def _plot_curves(
-    ax: Any,
-    data: pd.DataFrame,
-    env: str,
-    column: str,
-    band: str,
-    scale: float,
-) -> None:
-    plotted = False
-    for agent, net in VARIANTS.get(env, ()):
-        rows = data[(data["env"] == env) & (data["agent"] == agent) & (data["net"] == net)]
-        if rows.empty or column not in rows:
+        stem = out / f"failures_{row.env}_{row.agent}-{row.net}_seed{row.seed}"
+        csv = stem.with_suffix(".csv")
+        analysed.append(csv)
+        if not force and csv.is_file() and csv.stat().st_mtime >= model.stat().st_mtime:
             continue
-        stats = curve_stats(rows, column)
-        x = stats.index.to_numpy(dtype=float) / 1e6
-        mean = stats["mean"].to_numpy() * scale
-        if band == "std":
-            lo = (stats["mean"] - stats["std"]).to_numpy() * scale
-            hi = (stats["mean"] + stats["std"]).to_numpy() * scale
-        else:
-            lo, hi = stats["min"].to_numpy() * scale, stats["max"].to_numpy() * scale
-        n = rows["seed"].nunique()
-        (line,) = ax.plot(x, mean, label=f"{variant_label(agent, net)} (n={n})")
-        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-        plotted = True
-    if plotted:
-        ax.legend(
-            loc="best", fontsize="small", title=f"mean, {_band_text(band)}", title_fontsize="small"
-        )
-    else:
-        _no_data(ax)
-    ax.set_xlabel("training steps [millions]")
-    ax.grid(alpha=0.3)
-
-
-def _save(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
-    return path
-
-
-def _band_text(band: str) -> str:
-    return "min–max over seeds" if band == "minmax" else "±1 std over seeds"
-
-
-def plot_learning_curves(data: pd.DataFrame, fig_dir: Path, env: str, band: str) -> list[Path]:
-    """Collision-free fraction and p̃ vs training steps, one line per variant (Figs. 4/5, 8/9).
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-        fig_dir: Folder to write the PNGs to.
-        env: ``"highway"`` or ``"overtake"``.
-        band: ``"minmax"`` or ``"std"``, the shaded band around the mean over seeds.
-
-    Returns:
-        The two written paths.
-    """
-    plt = _pyplot()
-    title = ENV_TITLES.get(env, env)
-    pi_name = "p̃_o" if env == "overtake" else "p̃"
-    out = []
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    _plot_curves(ax, data, env, "collision_free", band, 100.0)
-    ax.set_ylabel("collision-free episodes [%]")
-    ax.set_title(f"{title}: collision-free evaluation episodes")
-    out.append(_save(fig, fig_dir / f"{env}_collision_free.png"))
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    _plot_curves(ax, data, env, "performance_index", band, 1.0)
-    ax.axhline(1.0, color="0.3", linestyle="--", linewidth=0.8)
-    ax.set_ylabel(f"performance index {pi_name}")
-    ax.set_title(f"{title}: performance index")
-    out.append(_save(fig, fig_dir / f"{env}_performance_index.png"))
-    return out
-
-
-def pi_histogram_columns(columns: Iterable[str]) -> list[str]:
-    """The ``pi_hist/<i>`` columns, ordered by bin index."""
-    hist = [c for c in columns if c.startswith("pi_hist/")]
-    return sorted(hist, key=lambda c: int(c.split("/", 1)[1]))
-
-
-def plot_pi_histograms(data: pd.DataFrame, fig_dir: Path, env: str = "highway") -> Path:
-    """Histogram of p̃ at the end of training for Agent1-CNN and Agent2-CNN (Fig. 6).
-
-    The counts are the ``pi_hist/<i>`` columns of each seed's final evaluation, summed over
-    seeds; the bins span ``[0, 1.5]`` like the harness's ``PI_HIST_EDGES``.
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-        fig_dir: Folder to write the PNG to.
-        env: Scenario to take the runs from.
-
-    Returns:
-        The written path.
-    """
-    plt = _pyplot()
-    final = final_evaluations(data)
-    cols = pi_histogram_columns(final.columns)
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
-    for ax, agent in zip(axes, ("agent1", "agent2"), strict=True):
-        rows = final[(final["env"] == env) & (final["agent"] == agent) & (final["net"] == "cnn")]
-        ax.set_title(f"{variant_label(agent, 'cnn')}, final evaluation")
-        ax.set_xlabel("performance index p̃")
-        if rows.empty or not cols:
-            _no_data(ax)
-            continue
-        counts = rows[cols].fillna(0).sum(axis=0).to_numpy(dtype=float)
-        edges = np.linspace(0.0, PI_HIST_MAX, len(cols) + 1)
-        ax.bar(edges[:-1], counts, width=np.diff(edges), align="edge", edgecolor="white")
-        ax.axvline(1.0, color="0.3", linestyle="--", linewidth=0.8)
-        ax.text(
-            0.02,
-            0.95,
-            f"{len(rows)} seeds, {int(counts.sum())} episodes",
-            transform=ax.transAxes,
-            va="top",
-            fontsize="small",
-        )
-    axes[0].set_ylabel("episodes (summed over seeds)")
-    return _save(fig, fig_dir / f"{env}_pi_histogram.png")
-
-
-def action_share_columns(rows: pd.DataFrame) -> list[str]:
-    """The ``action_share/<name>`` columns that hold values for these rows, in file order."""
-    return [c for c in rows.columns if c.startswith("action_share/") and rows[c].notna().any()]
-
-
-def plot_action_shares(
-    data: pd.DataFrame, fig_dir: Path, env: str = "highway", band: str = "minmax"
-) -> Path:
-    """Share of each action during training for Agent1-CNN and Agent2-CNN (Fig. 7).
-
-    Agent1's "stay" action is left out, as in the paper, since it dwarfs the lane changes.
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-        fig_dir: Folder to write the PNG to.
-        env: Scenario to take the runs from.
-        band: ``"minmax"`` or ``"std"``, the shaded band around the mean over seeds.
-
-    Returns:
-        The written path.
-    """
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 1, figsize=(6.4, 6.4))
-    for ax, agent in zip(axes, ("agent1", "agent2"), strict=True):
-        rows = data[(data["env"] == env) & (data["agent"] == agent) & (data["net"] == "cnn")]
-        title = f"{variant_label(agent, 'cnn')}: actions chosen in evaluation"
-        if agent == "agent1":
-            title += " (without 'stay')"
-        ax.set_title(title)
-        ax.set_xlabel("training steps [millions]")
-        ax.set_ylabel("share of actions [%]")
-        # Agent1's 'stay' is left out, as in the paper: it dwarfs the lane changes.
-        skip = "action_share/stay" if agent == "agent1" else None
-        cols = [c for c in action_share_columns(rows) if c != skip]
-        if rows.empty or not cols:
-            _no_data(ax)
-            continue
-        for col in cols:
-            stats = curve_stats(rows, col)
-            x = stats.index.to_numpy(dtype=float) / 1e6
-            if band == "std":
-                lo, hi = stats["mean"] - stats["std"], stats["mean"] + stats["std"]
-            else:
-                lo, hi = stats["min"], stats["max"]
-            (line,) = ax.plot(x, stats["mean"].to_numpy() * 100, label=col.split("/", 1)[1])
-            ax.fill_between(
-                x,
-                lo.to_numpy() * 100,
-                hi.to_numpy() * 100,
-                color=line.get_color(),
-                alpha=0.15,
-                linewidth=0,
-            )
-        ax.legend(loc="best", fontsize="small", ncol=3)
-        ax.grid(alpha=0.3)
-    return _save(fig, fig_dir / f"{env}_action_shares.png")
-
-
-def make_figures(data: pd.DataFrame, fig_dir: Path, band: str = "minmax") -> list[Path]:
-    """Write every figure of :data:`FIGURES` (a figure without runs says so, so links work).
-
-    Args:
-        data: The long DataFrame of :func:`load_evaluations`.
-        fig_dir: Folder to write the PNGs to.
-        band: ``"minmax"`` or ``"std"``, the band drawn around the mean over seeds.
-
-    Returns:
-        The written paths.
-    """
-    paths = plot_learning_curves(data, fig_dir, "highway", band)
-    paths.append(plot_pi_histograms(data, fig_dir, "highway"))
-    paths.append(plot_action_shares(data, fig_dir, "highway", band))
-    paths += plot_learning_curves(data, fig_dir, "overtake", band)
-    return paths
-
-
-# --------------------------------------------------------------------------------------------
-# Outputs
-
-
-def embed_table(
-    doc: Path, table_md: str, begin: str = TABLE_BEGIN, end_marker: str = TABLE_END
-) -> None:
-    """Replace the generated block between two markers of ``doc`` with ``table_md``.
-
-    Args:
-        doc: A markdown file holding the markers (by default :data:`TABLE_BEGIN` and
-            :data:`TABLE_END`).
-        table_md: The markdown to put between them.
-        begin: The opening marker.
-        end_marker: The closing marker.
-
-    Raises:
-        ValueError: If the markers are missing.
-    """
-    text = doc.read_text(encoding="utf-8")
-    start, end = text.find(begin), text.find(end_marker)
-    if start < 0 or end < start:
-        raise ValueError(f"{doc} lacks the markers {begin!r} ... {end_marker!r}")
-    head, tail = text[: start + len(begin)], text[end:]
-    doc.write_text(f"{head}\n{table_md.strip()}\n{tail}", encoding="utf-8")
+        sim_options = collision_analysis.run_sim_options(model.parent)
+        print(f"replaying the failures of {model}", flush=True)
+        collision_analysis.write_analysis([model], str(row.env), 1000, stem, sim_options)
+    if not analysed:
+        return None
+    return failure_summary.write_summary(out, out / "summary.md")
 
 
 def aggregate(
@@ -691,134 +90,130 @@ def aggregate(
     out: Path,
     *,
     band: str = "minmax",
-    figures: bool = True,
-    update_docs: Path | None = None,
+    figures_on: bool = True,
+    docs: Path | None = None,
+    archive: Path | None = None,
+    analysis: bool = False,
+    force_analysis: bool = False,
     exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED,
 ) -> pd.DataFrame:
     """Regenerate every output from the run directories below ``roots``.
 
     Args:
         roots: Folders holding run directories.
-        out: Output folder (``table2.md``, ``table2.csv``, ``late_training.md``,
-            ``late_training.csv``, ``evaluations_all.csv``, ``runs.md``, ``figures/``).
+        out: Output folder (see the module doc).
         band: ``"minmax"`` or ``"std"``, the band drawn around the mean over seeds.
-        figures: Whether to draw the figures.
-        update_docs: A markdown file whose table2 block (and late block, if it has one) is
-            replaced by the new tables.
+        figures_on: Whether to draw the figures.
+        docs: A markdown file whose generated blocks are replaced.
+        archive: The 0.1 runs for the before/after table and the dips (None: leave out).
+        analysis: Whether to replay and classify the final models' failures.
+        force_analysis: Replay every model, also those already analysed.
         exclude_experiments: Experiments whose runs are left out (default: ``smoke``).
 
     Returns:
         The Table II DataFrame.
 
     Raises:
-        NoRunsError: If no evaluations.csv is found.
+        NoRunsError: If no evaluations.csv is found below ``roots``.
     """
-    data = load_evaluations(roots, exclude_experiments)
+    excluded = list(exclude_experiments)
+    data = load_evaluations(roots, excluded)
     out.mkdir(parents=True, exist_ok=True)
-    table = table2(data)
-    n_runs = data["run_dir"].nunique()
-    table_md = table2_markdown(table, n_runs)
+    blocks: dict[str, str] = {}
+
+    table = tables.table2(data)
+    blocks["table2"] = tables.table2_markdown(table, data["run_dir"].nunique())
     table.to_csv(out / "table2.csv", index=False)
     (out / "table2.md").write_text(
-        "# Table II: our runs beside the paper's\n\n" + table_md, encoding="utf-8"
+        "# Table II: our runs beside the paper's\n\n" + blocks["table2"], encoding="utf-8"
     )
-    late = late_training(data)
-    late_md = late_training_markdown(late)
+
+    late = tables.late_training(data)
+    blocks["late"] = tables.late_training_markdown(late)
     late.to_csv(out / "late_training.csv", index=False)
     (out / "late_training.md").write_text(
-        "# The end of training: the last evaluations beside the final one\n\n" + late_md,
+        "# The end of training: the last evaluations beside the final one\n\n" + blocks["late"],
         encoding="utf-8",
     )
+
+    before = (
+        load_evaluations([archive], excluded, required=False)
+        if archive is not None
+        else pd.DataFrame()
+    )
+    ba = tables.before_after(before, data)
+    blocks["before_after"] = tables.before_after_markdown(ba)
+    ba.to_csv(out / "before_after.csv", index=False)
+    (out / "before_after.md").write_text(
+        "# Envs 0.1 against 0.2, over the same seeds\n\n" + blocks["before_after"],
+        encoding="utf-8",
+    )
+
+    versions: dict[str, Sequence[Path]] = {"0.2": roots}
+    if archive is not None:
+        versions = {"0.1": [archive], **versions}
+    evals = dips_mod.analyse(versions, out / "dips", figure=False)
+    blocks["dips"] = dips_mod.dips_markdown(evals)
+
     data.to_csv(out / "evaluations_all.csv", index=False)
-    (out / "runs.md").write_text(runs_markdown(data, out), encoding="utf-8")
-    if figures:
-        make_figures(data, out / "figures", band)
-    if update_docs is not None:
-        embed_table(update_docs, table_md)
-        if LATE_BEGIN in update_docs.read_text(encoding="utf-8"):
-            embed_table(update_docs, late_md, LATE_BEGIN, LATE_END)
+    (out / "runs.md").write_text(tables.runs_markdown(data), encoding="utf-8")
+    if figures_on:
+        figures.make_figures(data, out / "figures", band)
+        dips_mod.plot_dips(evals, out / "figures" / DIPS_FIGURE)
+
+    if analysis:
+        summary = analyse_failures(data, out / "analysis", force=force_analysis)
+        if summary is not None:
+            blocks["failures"] = summary.read_text(encoding="utf-8").split("\n", 1)[1]
+
+    if docs is not None:
+        for name, markdown in blocks.items():
+            tables.embed_block(docs, name, markdown)
     return table
-
-
-_DONE_LINE = re.compile(r"done: [\d,]+ steps in (\d+):(\d\d):(\d\d)")
-
-
-def _wall_minutes(log: Path) -> str:
-    """Training wall time from the run's closing log line, or "–" for an unfinished run."""
-    if not log.is_file():
-        return "–"
-    found = _DONE_LINE.findall(log.read_text(encoding="utf-8", errors="replace"))
-    if not found:
-        return "–"
-    h, m, s = (int(x) for x in found[-1])
-    return f"{h * 60 + m + s / 60:.0f}"
-
-
-def runs_markdown(data: pd.DataFrame, out: Path) -> str:
-    """One line per run: its final evaluation, its wall time and how to evaluate its model."""
-    lines = [
-        "# The runs behind the results",
-        "",
-        "Generated by `python experiments/aggregate.py`. `wall` is the training time from",
-        "the closing line of the run's `run.log` (evaluations included); the last column",
-        "evaluates the shipped checkpoint on the 1,000 evaluation episodes.",
-        "",
-        "| env | variant | seed | steps | collision-free | p̃ | wall [min] | evaluate the model |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for row in final_evaluations(data).itertuples(index=False):
-        run_dir = Path(str(row.run_dir))
-        models = sorted(run_dir.glob("final_model.zip")) or sorted(
-            run_dir.glob("model_*.zip"), key=lambda p: int(p.stem.split("_")[1])
-        )
-        try:
-            shown = run_dir.resolve().relative_to(REPO)
-        except ValueError:
-            shown = run_dir
-        command = (
-            f"`python -m truck_lanes.evaluate env={row.env} policy={shown / models[-1].name}`"
-            if models
-            else "(no model shipped)"
-        )
-        wall = _wall_minutes(run_dir / "run.log")
-        lines.append(
-            f"| {row.env} | {variant_label(str(row.agent), str(row.net))} | {row.seed} | "
-            f"{int(row.timesteps):,} | {100 * float(row.collision_free):.1f} % | "
-            f"{float(row.performance_index):.3f} | {wall} | {command} |"
-        )
-    return "\n".join(lines) + "\n"
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """Parse the command line."""
     parser = argparse.ArgumentParser(
-        description="Aggregate run directories into Table II and the paper's figures."
+        description="Regenerate Table II, the figures and the analyses from the run directories."
     )
     parser.add_argument(
         "roots",
         nargs="*",
         type=Path,
-        help="folders holding run directories (default: results/runs, multirun, outputs of the "
-        "repository)",
+        help="folders holding run directories (default: results/runs of the repository)",
     )
-    parser.add_argument("--out", type=Path, default=REPO / "results", help="output folder")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="output folder")
+    parser.add_argument(
+        "--docs",
+        type=Path,
+        default=DEFAULT_DOC,
+        metavar="MD",
+        help="markdown file whose generated blocks are replaced (default: docs/results.md)",
+    )
+    parser.add_argument("--no-docs", action="store_true", help="leave the docs alone")
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=ARCHIVE_ROOT,
+        help="the envs 0.1 runs for the before/after table (default: results/archive/v0.1/runs)",
+    )
     parser.add_argument(
         "--band", choices=("minmax", "std"), default="minmax", help="band around the mean"
     )
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
+    parser.add_argument(
+        "--no-analysis", action="store_true", help="do not replay the final models' failures"
+    )
+    parser.add_argument(
+        "--force-analysis", action="store_true", help="replay also the models already analysed"
+    )
     parser.add_argument(
         "--exclude-experiment",
         action="append",
         default=None,
         metavar="NAME",
         help="leave out runs of this experiment (repeatable; default: smoke; '' = none)",
-    )
-    parser.add_argument(
-        "--update-docs",
-        type=Path,
-        default=None,
-        metavar="MD",
-        help="also replace the generated table block of this markdown file (docs/results.md)",
     )
     return parser.parse_args(argv)
 
@@ -832,8 +227,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             roots,
             args.out,
             band=args.band,
-            figures=not args.no_figures,
-            update_docs=args.update_docs,
+            figures_on=not args.no_figures,
+            docs=None if args.no_docs else args.docs,
+            archive=args.archive if args.archive.is_dir() else None,
+            analysis=not args.no_analysis,
+            force_analysis=args.force_analysis,
             exclude_experiments=[e for e in (args.exclude_experiment or DEFAULT_EXCLUDED) if e],
         )
     except NoRunsError as err:

@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    python experiments/check_archive.py [ARCHIVE_RUNS] [--n-episodes 1000]
+    python -m experiments.check_archive [ARCHIVE_RUNS] [--n-episodes 1000]
 
 ``ARCHIVE_RUNS`` defaults to ``results/archive/v0.1/runs``. Each run directory's
 ``.hydra/config.yaml`` names the scenario, the agent and the ``env.sim`` options its model was
@@ -20,8 +20,8 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from truck_lanes.agents.policy import load_policy
-from truck_lanes.envs.evaluation import evaluate
+from truck_lanes.agents import load_policy
+from truck_lanes.envs import evaluate
 
 DEFAULT_ROOT = Path("results/archive/v0.1/runs")
 

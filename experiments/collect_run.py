@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from run_dirs import (
+
+from experiments.run_dirs import (
     EVALUATIONS_CSV,
     RUN_JSON,
     RunInfo,

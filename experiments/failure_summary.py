@@ -13,11 +13,14 @@ writes and counts, per model, its failures by pattern:
 - **rear-end** (runs into the car ahead) and **hit from behind**.
 
 For the "oncoming, returning" crashes it adds their timing: the closing speed, and how long
-an oncoming car at that speed takes from the observation's 200 m horizon to the truck.
+an oncoming car at that speed takes from the observation's horizon to the truck. The horizon
+is the overtaking scenario's Δs_max (1,000 m since envs 0.2; ``--obs-distance 200`` for the
+analyses of the 0.1 archive).
 
 Usage::
 
-    python experiments/failure_summary.py [results/analysis] [--out results/analysis/summary.md]
+    python -m experiments.failure_summary [results/analysis] [--out results/analysis/summary.md]
+        [--obs-distance M]
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from truck_lanes.sim import SimParams
+from truck_lanes.envs import make_sim_params
 
 PATTERNS = (
     "off road, repeated press",
@@ -182,26 +185,49 @@ def to_markdown(df: pd.DataFrame, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def overtaking_horizon(obs_distance: float | None = None) -> float:
+    """Δs_max of the overtaking observation [m]: ``obs_distance``, else the scenario default."""
+    return make_sim_params("overtake", {"obs_distance": obs_distance}).obs_range
+
+
+def summary_markdown(folder: Path, command: str, obs_distance: float | None = None) -> str:
+    """The pattern table of ``folder`` and the timing of the returning crashes."""
+    df = summarise(folder)
+    horizon = overtaking_horizon(obs_distance)
+    return to_markdown(df, command) + returning_markdown(
+        returning_crashes(load_failures(folder), horizon), horizon
+    )
+
+
+def write_summary(folder: Path, out: Path, obs_distance: float | None = None) -> Path:
+    """Write ``out`` (markdown) and ``out`` with ``.csv`` (the counts); returns ``out``."""
+    command = f"python -m experiments.failure_summary {folder} --out {out}" + (
+        f" --obs-distance {obs_distance:g}" if obs_distance is not None else ""
+    )
+    out.write_text(summary_markdown(folder, command, obs_distance))
+    summarise(folder).to_csv(out.with_suffix(".csv"), index=False)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", nargs="?", type=Path, default=Path("results/analysis"))
     ap.add_argument("--out", type=Path, default=None, help="write the markdown table here")
+    ap.add_argument(
+        "--obs-distance",
+        type=float,
+        default=None,
+        help="Δs_max of the analysed models' overtaking observation [m] (default: the "
+        "scenario's, 1,000 m; 200 for the 0.1 archive)",
+    )
     args = ap.parse_args()
-    df = summarise(args.folder)
-    command = (
-        "python experiments/failure_summary.py "
-        + str(args.folder)
-        + (f" --out {args.out}" if args.out else "")
-    )
-    horizon = SimParams().obs_range
-    text = to_markdown(df, command) + returning_markdown(
-        returning_crashes(load_failures(args.folder), horizon), horizon
-    )
     if args.out:
-        args.out.write_text(text)
-        df.to_csv(args.out.with_suffix(".csv"), index=False)
+        write_summary(args.folder, args.out, args.obs_distance)
         print(f"wrote {args.out} and {args.out.with_suffix('.csv')}")
-    print(text)
+        print(args.out.read_text())
+    else:
+        command = f"python -m experiments.failure_summary {args.folder}"
+        print(summary_markdown(args.folder, command, args.obs_distance))
 
 
 if __name__ == "__main__":

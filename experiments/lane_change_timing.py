@@ -1,10 +1,11 @@
-"""Lane-change timing of the truck's two-point controller at 15, 20 and 25 m/s (SPEC §1).
+"""Lane-change timing of the truck's two-point controller at 15, 20 and 25 m/s.
 
 Run::
 
-    python experiments/lane_change_timing.py [--dt 0.01] [--out results/lane_change_timing.md]
+    python -m experiments.lane_change_timing [--dt 0.01] [--out results/lane_change_timing.md]
 
-A one-lane change to the left on an empty road at constant speed. *Complete* is SPEC §1's:
+A one-lane change to the left on an empty road at constant speed. *Complete* is the one of
+docs/simulator.md, "Lateral control":
 the front axle's lateral error stays under 0.1 m and the tractor heading within 0.01 rad from
 then on. Also reported: the front axle's overshoot past the target centreline, the trailer
 axle's settling time to 0.1 m, and the peak lateral acceleration of the front axle.
@@ -19,8 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from truck_lanes.sim import BatchedSim, Scenario, SimParams
-from truck_lanes.sim.core import advance
-from truck_lanes.sim.layout import E_PSI2, P_L1, P_L2, P_NSUB, V_PSI, V_Y
 
 ROWS = np.zeros(1, dtype=np.int64)
 
@@ -34,7 +33,8 @@ def settle_time(t: np.ndarray, ok: np.ndarray) -> float:
 
 
 def lane_change(v: float, dt: float, seconds: float = 10.0) -> dict[str, float]:
-    params = SimParams(dt=dt).replace(scenario={"n_cars": 1})
+    # One decision per integration step, so every step's pose is recorded.
+    params = SimParams(dt=dt, decision_interval=dt).replace(scenario={"n_cars": 1})
     sim = BatchedSim(params, 1)
     sim.load(
         0,
@@ -51,16 +51,15 @@ def lane_change(v: float, dt: float, seconds: float = 10.0) -> dict[str, float]:
         ),
     )
     sim.command(ROWS, np.array([1]), np.array([0.0]), np.array([False]))
-    p = sim.p.copy()
-    p[P_NSUB] = 1
     n = round(seconds / dt)
     y_front, psi, y_trailer = np.empty(n), np.empty(n), np.empty(n)
+    l2 = params.truck.trailer_wheelbase
     for k in range(n):
-        advance(sim.veh, sim.ego, sim.starts, sim.speeds, ROWS, p)
-        veh, ego = sim.veh[0], sim.ego[0]
-        y_front[k] = veh[0, V_Y] + p[P_L1] * math.sin(veh[0, V_PSI])
-        psi[k] = veh[0, V_PSI]
-        y_trailer[k] = veh[0, V_Y] - p[P_L2] * math.sin(ego[E_PSI2])
+        sim.advance(ROWS)
+        pose = sim.pose(0)
+        y_front[k] = pose.front_axle_y
+        psi[k] = pose.heading
+        y_trailer[k] = pose.y - l2 * math.sin(pose.trailer_heading)
     t = np.arange(1, n + 1) * dt
     target = 2 * params.scenario.lane_width
     ay = np.gradient(np.gradient(y_front, dt), dt)
@@ -82,7 +81,7 @@ def main() -> None:
     head = "| " + " | ".join(rows[0]) + " |"
     lines = [head, "|" + "---|" * len(rows[0])]
     lines += ["| " + " | ".join(f"{x:.2f}" for x in r.values()) + " |" for r in rows]
-    cmd = f"python experiments/lane_change_timing.py --dt {args.dt}"
+    cmd = f"python -m experiments.lane_change_timing --dt {args.dt}"
     text = f"# Lane-change timing\n\nMade by `{cmd}`.\n\n" + "\n".join(lines) + "\n"
     print(text)
     if args.out:

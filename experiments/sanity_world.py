@@ -2,7 +2,7 @@
 
 Run::
 
-    python experiments/sanity_world.py [--episodes 1000] [--out results/sanity_world]
+    python -m experiments.sanity_world [--episodes 1000] [--out results/sanity_world]
 
 Writes ``<out>.csv`` and ``<out>.md``. The reference must be (nearly) collision-free and
 score exactly 1 against itself; "stay" is safe but slower; "random" collides.
@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from truck_lanes.envs.evaluation import evaluate
-from truck_lanes.envs.policies import make_policy
+from truck_lanes.envs import evaluate, make_policy
 
 CASES = [("reference", None), ("stay", None), ("random", "agent1"), ("random", "agent2")]
 
@@ -55,7 +54,7 @@ def main() -> None:
     df = pd.DataFrame(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(args.out.with_suffix(".csv"), index=False)
-    cmd = f"python experiments/sanity_world.py --episodes {args.episodes} --out {args.out}"
+    cmd = f"python -m experiments.sanity_world --episodes {args.episodes} --out {args.out}"
     md = [
         f"# Sanity of the simulated world\n\nMade by `{cmd}`.\n",
         df.drop(columns=["wall_s"]).to_markdown(index=False, floatfmt=".3f"),

@@ -1,4 +1,4 @@
-"""Tests of experiments/aggregate.py and experiments/collect_run.py on synthetic run folders.
+"""Tests of the experiments package on synthetic run folders and on the 0.1 archive.
 
 The run folders follow docs/CONTRACTS.md (evaluations.csv columns, .hydra/ files, model and
 buffer files) and carry known numbers, so the table cells can be checked by hand.
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,13 +18,21 @@ import pandas as pd
 import pytest
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "experiments"))
+from experiments import (
+    aggregate,
+    collect_run,
+    dips,
+    failure_summary,
+    figures,
+    loading,
+    run_dirs,
+    tables,
+)
 
-import aggregate  # noqa: E402
-import collect_run  # noqa: E402
-import failure_summary  # noqa: E402
-import run_dirs  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
+ARCHIVE = REPO / "results" / "archive" / "v0.1"
+TABLE_BEGIN, TABLE_END = tables.block_markers("table2")
+LATE_BEGIN, LATE_END = tables.block_markers("late")
 
 ACTIONS = {
     "agent1": ("stay", "left", "right"),
@@ -157,9 +166,15 @@ def runs_root(tmp_path: Path) -> Path:
 
 
 def run_script(name: str, *args: object) -> subprocess.CompletedProcess[str]:
-    """Run experiments/<name> as the docs say: ``python experiments/<name> ARGS``."""
-    cmd = [sys.executable, str(REPO / "experiments" / name), *(str(a) for a in args)]
-    return subprocess.run(cmd, capture_output=True, text=True, check=False)
+    """Run a module of the package as the docs say: ``python -m experiments.<name> ARGS``."""
+    module = "experiments." + name.removesuffix(".py")
+    cmd = [sys.executable, "-m", module, *(str(a) for a in args)]
+    return subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=REPO)
+
+
+def outside_blocks(text: str) -> str:
+    """``text`` without the contents of its generated blocks."""
+    return re.sub(r"(<!-- (\w+):begin[^>]*-->).*?(<!-- \2:end -->)", r"\1\3", text, flags=re.S)
 
 
 def cell(table: pd.DataFrame, env: str, agent: str, net: str) -> pd.Series:
@@ -170,7 +185,7 @@ def cell(table: pd.DataFrame, env: str, agent: str, net: str) -> pd.Series:
 
 def test_table2_mean_std_n_steps(runs_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "results"
-    table = aggregate.aggregate([runs_root], out, figures=False)
+    table = aggregate.aggregate([runs_root], out, figures_on=False)
 
     a1 = cell(table, "highway", "agent1", "cnn")
     assert a1["n_seeds"] == 2
@@ -220,22 +235,23 @@ def test_table2_mean_std_n_steps(runs_root: Path, tmp_path: Path) -> None:
     assert "100k–150k" in agent1_line
     fcnn_line = next(line for line in md.splitlines() if line.startswith("| Agent2-FCNN |"))
     cells = [c.strip() for c in fcnn_line.strip("|").split("|")]
-    # Highway: ours –, paper 86 %, ours –, paper 0.96, n 0, steps –; overtaking: all – / 0.
-    assert cells[1:7] == ["–", "86 %", "–", "0.96", "0", "–"]
-    assert cells[7:] == ["–", "–", "–", "–", "0", "–"]
+    # Highway: no runs yet (not zeros), beside the paper's 86 % and 0.96; overtaking: not in
+    # the paper and no runs, so all dashes.
+    assert cells[1:7] == ["no runs yet", "86 %", "no runs yet", "0.96", "0", "–"]
+    assert cells[7:] == ["–"] * 6
 
 
 def test_long_dataframe(runs_root: Path) -> None:
-    data = aggregate.load_evaluations([runs_root])
+    data = loading.load_evaluations([runs_root])
     assert list(data.columns[:5]) == ["env", "agent", "net", "seed", "timesteps"]
     assert len(data) == 3 + 2 + 2 + 2
     assert set(data["env"]) == {"highway"}
-    final = aggregate.final_evaluations(data)
+    final = loading.final_evaluations(data)
     assert len(final) == 4
     assert sorted(final["timesteps"]) == [100_000, 100_000, 100_000, 150_000]
     # Agent1 rows have no Agent2 action shares.
     a1 = data[data["agent"] == "agent1"]
-    assert aggregate.action_share_columns(a1) == [
+    assert loading.action_share_columns(a1) == [
         "action_share/stay",
         "action_share/left",
         "action_share/right",
@@ -243,9 +259,9 @@ def test_long_dataframe(runs_root: Path) -> None:
 
 
 def test_curve_stats_over_seeds_of_different_lengths(runs_root: Path) -> None:
-    data = aggregate.load_evaluations([runs_root])
+    data = loading.load_evaluations([runs_root])
     rows = data[data["agent"] == "agent1"]
-    stats = aggregate.curve_stats(rows, "performance_index")
+    stats = loading.curve_stats(rows, "performance_index")
     assert list(stats.index) == [50_000, 100_000, 150_000]
     assert list(stats["n"]) == [2, 2, 1]
     assert stats.loc[100_000, "mean"] == pytest.approx((0.95 + 0.98) / 2)
@@ -266,22 +282,27 @@ def test_figures_are_written(runs_root: Path, tmp_path: Path) -> None:
 def test_cli_regenerates_everything_and_embeds_the_table(runs_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "results"
     doc = tmp_path / "results_doc.md"
-    doc.write_text(f"# Results\n\n{aggregate.TABLE_BEGIN}\nold\n{aggregate.TABLE_END}\n\nafter\n")
-    proc = run_script("aggregate.py", runs_root, "--out", out, "--update-docs", doc)
+    doc.write_text(f"# Results\n\n{TABLE_BEGIN}\nold\n{TABLE_END}\n\nafter\n")
+    proc = run_script("aggregate.py", runs_root, "--out", out, "--docs", doc, "--no-analysis")
     assert proc.returncode == 0, proc.stderr
-    assert {p.name for p in (out / "figures").iterdir()} == set(aggregate.FIGURES)
+    assert {p.name for p in (out / "figures").iterdir()} == {
+        *aggregate.FIGURES,
+        aggregate.DIPS_FIGURE,
+    }
+    for name in ("before_after.md", "dips.md", "late_training.md", "runs.md"):
+        assert (out / name).is_file(), name
     assert (out / "table2.csv").is_file()
     assert (out / "evaluations_all.csv").is_file()
     text = doc.read_text()
     assert "old" not in text
     assert text.endswith("after\n")
     assert "| Agent1-CNN |" in text
-    assert text.count(aggregate.TABLE_BEGIN) == 1
+    assert text.count(TABLE_BEGIN) == 1
 
 
 def test_pi_histogram_sums_final_rows_over_seeds(runs_root: Path) -> None:
-    final = aggregate.final_evaluations(aggregate.load_evaluations([runs_root]))
-    cols = aggregate.pi_histogram_columns(final.columns)
+    final = loading.final_evaluations(loading.load_evaluations([runs_root]))
+    cols = loading.pi_histogram_columns(final.columns)
     assert cols[:3] == ["pi_hist/0", "pi_hist/1", "pi_hist/2"]
     assert len(cols) == N_BINS
     a1 = final[final["agent"] == "agent1"][cols].sum(axis=0)
@@ -291,10 +312,10 @@ def test_pi_histogram_sums_final_rows_over_seeds(runs_root: Path) -> None:
     assert a1.sum() == 2000
 
 
-def test_histogram_edges_match_the_harness() -> None:
-    evaluation = pytest.importorskip("truck_lanes.envs.evaluation")
-    edges = np.linspace(0.0, aggregate.PI_HIST_MAX, N_BINS + 1)
-    np.testing.assert_allclose(evaluation.PI_HIST_EDGES, edges)
+def test_histograms_of_another_bin_count_are_refused(runs_root: Path, tmp_path: Path) -> None:
+    data = loading.load_evaluations([runs_root]).drop(columns=["pi_hist/59"])
+    with pytest.raises(ValueError, match="59 pi_hist bins"):
+        figures.plot_pi_histograms(data, tmp_path)
 
 
 def test_duplicate_runs_count_once(runs_root: Path, tmp_path: Path) -> None:
@@ -302,8 +323,8 @@ def test_duplicate_runs_count_once(runs_root: Path, tmp_path: Path) -> None:
     src = runs_root / "paper_highway" / "highway" / "agent2-cnn" / "seed0"
     collect_run.collect_run(src, collected)
     with pytest.warns(UserWarning, match="duplicate"):
-        data = aggregate.load_evaluations([collected, runs_root])
-    final = aggregate.final_evaluations(data)
+        data = loading.load_evaluations([collected, runs_root])
+    final = loading.final_evaluations(data)
     assert len(final) == 4
     a2s0 = final[(final["agent"] == "agent2") & (final["seed"] == 0)]
     # Equal length: the first root (the collected copy) wins.
@@ -363,12 +384,12 @@ def test_overtake_runs_fill_their_cells(runs_root: Path, tmp_path: Path) -> None
         collision_free=[1.0, 1.0],
         performance_index=[1.0, 1.05],
     )
-    table = aggregate.table2(aggregate.load_evaluations([runs_root]))
+    table = tables.table2(loading.load_evaluations([runs_root]))
     ov = cell(table, "overtake", "agent1", "cnn")
     assert ov["n_seeds"] == 1
     assert ov["performance_index_mean"] == pytest.approx(1.05)
     assert math.isnan(ov["performance_index_std"])  # one seed: no spread
-    md = aggregate.table2_markdown(table, n_runs=5)
+    md = tables.table2_markdown(table, n_runs=5)
     line = next(r for r in md.splitlines() if r.startswith("| Agent1-CNN |"))
     assert "| 1.050 | 1.06 | 1 | 100k |" in line
 
@@ -386,14 +407,22 @@ def test_smoke_runs_are_left_out_by_default(runs_root: Path, tmp_path: Path) -> 
         performance_index=[0.5, 0.6],
         experiment="smoke",
     )
-    table = aggregate.table2(aggregate.load_evaluations([runs_root, smoke]))
+    table = tables.table2(loading.load_evaluations([runs_root, smoke]))
     assert cell(table, "highway", "agent1", "fcnn")["n_seeds"] == 0
-    with pytest.raises(aggregate.NoRunsError):
-        aggregate.load_evaluations([smoke])
-    table = aggregate.table2(aggregate.load_evaluations([smoke], exclude_experiments=()))
+    with pytest.raises(loading.NoRunsError):
+        loading.load_evaluations([smoke])
+    table = tables.table2(loading.load_evaluations([smoke], exclude_experiments=()))
     assert cell(table, "highway", "agent1", "fcnn")["n_seeds"] == 1
     proc = run_script(
-        "aggregate.py", smoke, "--out", tmp_path / "o", "--no-figures", "--exclude-experiment", ""
+        "aggregate.py",
+        smoke,
+        "--out",
+        tmp_path / "o",
+        "--no-figures",
+        "--no-docs",
+        "--no-analysis",
+        "--exclude-experiment",
+        "",
     )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "o" / "table2.md").is_file()
@@ -402,9 +431,9 @@ def test_smoke_runs_are_left_out_by_default(runs_root: Path, tmp_path: Path) -> 
 def test_empty_root_fails_clearly(tmp_path: Path) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(aggregate.NoRunsError, match=r"no evaluations\.csv found"):
-        aggregate.load_evaluations([empty])
-    proc = run_script("aggregate.py", empty, "--out", tmp_path / "out")
+    with pytest.raises(loading.NoRunsError, match=r"no evaluations\.csv found"):
+        loading.load_evaluations([empty])
+    proc = run_script("aggregate.py", empty, "--out", tmp_path / "out", "--no-docs")
     assert proc.returncode == 2
     assert "no evaluations.csv found under" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -492,22 +521,17 @@ def test_results_doc_embeds_the_generated_table_and_links_every_figure(
         assert f"(../results/figures/{name})" in text, name
     doc = tmp_path / "results.md"
     doc.write_text(text)
-    aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
+    aggregate.aggregate([runs_root], tmp_path / "results", figures_on=False, docs=doc)
     generated = (tmp_path / "results" / "table2.md").read_text()
     table = generated.split("\n\n", 1)[1].strip()
     new = doc.read_text()
     assert table in new
-    # Only the blocks between the markers changed.
-    assert new.split(aggregate.TABLE_BEGIN)[0] == text.split(aggregate.TABLE_BEGIN)[0]
-
-    def between_blocks(t: str) -> str:
-        return t.split(aggregate.TABLE_END)[1].split(aggregate.LATE_BEGIN)[0]
-
-    assert between_blocks(new) == between_blocks(text)
-    assert new.split(aggregate.LATE_END)[1] == text.split(aggregate.LATE_END)[1]
+    # Only the generated blocks changed.
+    assert outside_blocks(new) == outside_blocks(text)
+    assert "No seed has runs of both envs 0.1 and 0.2 yet." in new  # no archive given
     assert "No run has 5 evaluations yet." in new  # the synthetic runs are short
     # Regenerating is idempotent.
-    aggregate.aggregate([runs_root], tmp_path / "results", figures=False, update_docs=doc)
+    aggregate.aggregate([runs_root], tmp_path / "results", figures_on=False, docs=doc)
     assert doc.read_text() == new
 
 
@@ -576,8 +600,8 @@ def test_failure_summary_counts_each_pattern(tmp_path: Path) -> None:
 
 
 def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_path: Path) -> None:
-    data = aggregate.load_evaluations([runs_root])
-    late = aggregate.late_training(data, k=2)
+    data = loading.load_evaluations([runs_root])
+    late = tables.late_training(data, k=2)
     # agent1-cnn: seed0's last two are (1.0, 1.0), seed1's (1.0, 0.9).
     a1 = cell(late, "highway", "agent1", "cnn")
     assert a1["n_seeds"] == 2
@@ -591,16 +615,19 @@ def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_pa
     assert a2["late_collision_free_worst"] == pytest.approx(0.5)
     assert a2["seeds_collision_free_throughout"] == 0
     # With k = 3 only agent1-cnn seed 0 has enough evaluations.
-    late3 = aggregate.late_training(data, k=3)
+    late3 = tables.late_training(data, k=3)
     assert list(late3["n_seeds"]) == [1]
-    md = aggregate.late_training_markdown(late, k=2)
-    assert "| Highway | Agent1-CNN | 2 | 95.0 ± 7.1 % | 97.5 ± 3.5 % | 90.0 % | 1 of 2 |" in md
-    assert "No run has 9 evaluations yet." in aggregate.late_training_markdown(
-        aggregate.late_training(data, k=9), k=9
+    md = tables.late_training_markdown(late, k=2)
+    assert (
+        "| Highway | Agent1-CNN | 2 | 50k–150k | 95.0 ± 7.1 % | 97.5 ± 3.5 % | 90.0 % | 1 of 2 |"
+        in md
+    )
+    assert "No run has 9 evaluations yet." in tables.late_training_markdown(
+        tables.late_training(data, k=9), k=9
     )
     doc = tmp_path / "doc.md"
-    doc.write_text(f"a\n{aggregate.LATE_BEGIN}\nold\n{aggregate.LATE_END}\nb\n")
-    aggregate.embed_table(doc, md, aggregate.LATE_BEGIN, aggregate.LATE_END)
+    doc.write_text(f"a\n{LATE_BEGIN}\nold\n{LATE_END}\nb\n")
+    assert tables.embed_block(doc, "late", md)
     text = doc.read_text()
     assert "old" not in text and "| Highway | Agent1-CNN | 2 |" in text and text.endswith("b\n")
 
@@ -627,3 +654,172 @@ def test_returning_crash_timing(tmp_path: Path) -> None:
     assert (stats["warning_min"], stats["warning_max"]) == pytest.approx((4.0, 5.0))
     assert "2 crashes with an oncoming car" in failure_summary.returning_markdown(stats, 200.0)
     assert failure_summary.returning_crashes(pd.DataFrame(), 200.0) is None
+
+
+def test_before_after_compares_the_same_seeds_at_a_common_step(tmp_path: Path) -> None:
+    old, new = tmp_path / "v01", tmp_path / "v02"
+    steps = [1_000_000, 1_050_000, 1_100_000]
+    for seed, cf_old, cf_new in ((0, [0.9, 1.0, 0.95], [1.0, 1.0]), (1, [1.0] * 3, [0.8, 1.0])):
+        write_run(
+            old / "overtake" / "agent2-cnn" / f"seed{seed}",
+            env="overtake",
+            agent="agent2",
+            net="cnn",
+            seed=seed,
+            steps=steps,
+            collision_free=cf_old,
+            performance_index=[1.1, 1.1, 1.2],
+        )
+        # The 0.2 run is still training: it reached 1.05M only.
+        write_run(
+            new / "overtake" / "agent2-cnn" / f"seed{seed}",
+            env="overtake",
+            agent="agent2",
+            net="cnn",
+            seed=seed,
+            steps=steps[:2],
+            collision_free=cf_new,
+            performance_index=[1.15, 1.16],
+        )
+    # A seed only 0.2 has does not enter the comparison.
+    write_run(
+        new / "overtake" / "agent2-cnn" / "seed4",
+        env="overtake",
+        agent="agent2",
+        net="cnn",
+        seed=4,
+        steps=steps,
+        collision_free=[0.0] * 3,
+        performance_index=[0.5] * 3,
+    )
+    ba = tables.before_after(loading.load_evaluations([old]), loading.load_evaluations([new]))
+    r = cell(ba, "overtake", "agent2", "cnn")
+    assert (r["n_seeds"], r["seeds"]) == (2, "0 1")
+    assert (r["step_min"], r["step_max"]) == (1_050_000, 1_050_000)
+    assert r["v01_collision_free"] == pytest.approx(1.0)  # both seeds at 1.05M
+    assert r["v02_collision_free"] == pytest.approx(1.0)
+    assert r["v01_performance_index"] == pytest.approx(1.1)
+    assert r["v02_performance_index"] == pytest.approx(1.16)
+    assert r["v01_late_collision_free"] == pytest.approx((0.95 + 1.0) / 2)
+    assert r["v02_late_collision_free"] == pytest.approx((1.0 + 0.9) / 2)
+    assert (r["v01_late_perfect"], r["v02_late_perfect"], r["late_evaluations"]) == (3, 3, 4)
+    md = tables.before_after_markdown(ba)
+    assert "| Overtaking | Agent2-CNN | 2 | 0 1 | 1.05M | 100.0 % | 100.0 % |" in md
+    assert "3 of 4" in md
+    assert "No seed" in tables.before_after_markdown(tables.before_after(pd.DataFrame(), ba))
+
+
+def test_dip_phases_against_the_target_updates(tmp_path: Path) -> None:
+    # 30k between target copies, an evaluation every 50k: the phases cycle 20k, 10k, 30k.
+    assert list(dips.phase(np.array([50_000, 100_000, 150_000, 200_000]), 30_000)) == [
+        20_000,
+        10_000,
+        30_000,
+        20_000,
+    ]
+    steps = list(range(500_000, 1_050_000, 50_000))
+    cf = [1.0] * len(steps)
+    cf[steps.index(600_000)] = 0.6  # a dip, 600k = 20 x 30k: phase 30k
+    cf[steps.index(800_000)] = 0.95  # too shallow for a dip
+    cf[-1] = 0.5  # the last evaluation has no right neighbour: no dip
+    run = write_run(
+        tmp_path / "r" / "overtake" / "agent2-cnn" / "seed0",
+        env="overtake",
+        agent="agent2",
+        net="cnn",
+        seed=0,
+        steps=steps,
+        collision_free=cf,
+        performance_index=[1.0] * len(steps),
+    )
+    config = yaml.safe_load((run / ".hydra" / "config.yaml").read_text())
+    config.update({"train": {"target_update_interval": 30_000}, "eval": {"freq": 50_000}})
+    (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
+    evals = dips.analyse({"0.2": [tmp_path / "r"]}, tmp_path / "out" / "dips")
+    found = dips.dip_list(evals)
+    assert list(found["timesteps"]) == [600_000]
+    assert list(found["phase"]) == [30_000]
+    assert found["drop"].item() == pytest.approx(0.4)
+    table = dips.phase_table(evals)
+    assert set(table["phase"]) == {10_000, 20_000, 30_000}
+    assert table["evaluations"].sum() == len(steps) - 2
+    md = (tmp_path / "out" / "dips.md").read_text()
+    assert "| 0.2 | Overtaking | Agent2-CNN | 1 |" in md
+    assert "1 dips" in md
+    assert (tmp_path / "out" / "dips.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_returning_crash_horizon_is_the_overtaking_scenarios() -> None:
+    assert failure_summary.overtaking_horizon() == pytest.approx(1000.0)
+    assert failure_summary.overtaking_horizon(200.0) == pytest.approx(200.0)
+
+
+def test_experiments_import_only_the_public_api_of_truck_lanes() -> None:
+    import ast
+    import importlib
+
+    public = {"truck_lanes", "truck_lanes.sim", "truck_lanes.envs", "truck_lanes.agents"}
+    for path in sorted((REPO / "experiments").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    assert not alias.name.startswith("truck_lanes."), (path.name, alias.name)
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("truck_lanes"):
+                assert node.module in public, (path.name, node.module)
+                exported = set(importlib.import_module(node.module).__all__)
+                for alias in node.names:
+                    assert alias.name in exported, (path.name, node.module, alias.name)
+
+
+def test_experiments_is_imported_as_a_package_not_through_sys_path() -> None:
+    patch = re.compile(r"sys\.path\.\w+\(.*" + "experiments")
+    for path in (REPO / "tests").glob("*.py"):
+        assert not patch.search(path.read_text()), path.name
+    assert aggregate.__name__ == "experiments.aggregate"
+
+
+@pytest.mark.skipif(not (ARCHIVE / "runs").is_dir(), reason="no 0.1 archive")
+def test_the_archive_regenerates_its_table2(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    proc = run_script(
+        "aggregate.py",
+        ARCHIVE / "runs",
+        "--out",
+        out,
+        "--no-docs",
+        "--no-analysis",
+        "--no-figures",
+        "--archive",
+        ARCHIVE / "runs",
+    )
+    assert proc.returncode == 0, proc.stderr
+    ours = pd.read_csv(out / "table2.csv")
+    committed = pd.read_csv(ARCHIVE / "table2.csv")
+    cols = ["env", "agent", "net", "n_seeds", "collision_free_mean", "performance_index_mean"]
+    pd.testing.assert_frame_equal(ours[cols], committed[cols])
+    # The archive against itself: the same numbers before and after.
+    ba = pd.read_csv(out / "before_after.csv")
+    assert len(ba) == 5
+    np.testing.assert_allclose(ba["v01_collision_free"], ba["v02_collision_free"])
+    assert "dips / evaluations at 10k" in (out / "dips.md").read_text()
+
+
+@pytest.mark.skipif(not (ARCHIVE / "runs").is_dir(), reason="no 0.1 archive")
+def test_collision_analysis_replays_the_archived_failures() -> None:
+    from experiments import collision_analysis
+
+    run = ARCHIVE / "runs" / "overtake" / "agent2-cnn" / "seed1"
+    sim = collision_analysis.run_sim_options(run)
+    assert sim == {"obs_lane_flags": "front_axle", "obs_distance": 200.0}
+    n = 64  # 6 failed episodes among them
+    df, summary = collision_analysis.analyse(run / "final_model.zip", "overtake", n, sim)
+    committed = pd.read_csv(ARCHIVE / "analysis" / "failures_overtake_agent2-cnn_seed1.csv")
+    committed = committed[committed["seed"] < 1_000_000_000 + n]
+    assert len(df) == len(committed) > 0
+    assert summary["crashes"] + summary["off_road"] == len(df)
+    ours = df.sort_values("seed").reset_index(drop=True)
+    committed = committed.sort_values("seed").reset_index(drop=True)
+    for col in ("seed", "kind", "ego_lane", "setpoint_lane", "last_actions"):
+        assert list(ours[col]) == list(committed[col]), col
+    np.testing.assert_allclose(ours["time_s"], committed["time_s"])
+    np.testing.assert_allclose(ours["ego_speed"], committed["ego_speed"])

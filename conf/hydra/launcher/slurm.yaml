@@ -29,5 +29,5 @@ setup:
 # Requeues of a run that hits timeout_min. The paper experiments set resume: true, so a
 # requeued run continues from its last checkpoint; raise this (e.g. 3) on short partitions.
 max_num_timeout: 0
-# submitit's logs and pickles, per job; skipped by experiments/aggregate.py.
+# submitit's logs and pickles, per job; skipped by python -m experiments.aggregate.
 submitit_folder: ${hydra.sweep.dir}/.submitit/%j
