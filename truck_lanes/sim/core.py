@@ -98,7 +98,7 @@ from truck_lanes.sim.scenario import Scenario, generate
 from truck_lanes.sim.trajectory import n_segments, trajectory_speed
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _accelerations(
     veh: np.ndarray,
     ego: np.ndarray,
@@ -128,7 +128,7 @@ def _accelerations(
         acc[0] = max(ego[b, E_ACMD], p[P_AMIN])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _steer(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> float:
     """Phase 2: the ego's lateral control on the pre-step state; returns the new steer angle."""
     v_e = veh[b, 0, V_V]
@@ -147,7 +147,7 @@ def _steer(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> float:
     return steer
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _integrate(
     veh: np.ndarray, ego: np.ndarray, b: int, acc: np.ndarray, steer: float, p: np.ndarray
 ) -> None:
@@ -187,7 +187,7 @@ def _integrate(
     ego[b, E_DIST] = veh[b, 0, V_X] - ego[b, E_X0]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lane_change_progress(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> None:
     """Phase 4: the front-axle lane, and whether a lane change is complete.
 
@@ -203,7 +203,7 @@ def _lane_change_progress(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarra
             ego[b, E_LC] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _contacts(veh: np.ndarray, ego: np.ndarray, b: int, p: np.ndarray) -> None:
     """Phase 5: collisions (oriented boxes, which end the episode) and near collisions.
 
@@ -251,6 +251,9 @@ def advance(
     The ego's commands (setpoint lane, IDM or fixed acceleration) must already be written
     into ``ego``. Writes collision, near-collision and lane-change flags back into ``ego``.
     Each integration step runs the five phases in order; a collision ends the row's interval.
+    The phases are inlined into this kernel (numba's ``inline="always"``): as separate calls,
+    passing the state arrays costs a reference count per array and call, which made an
+    overtaking evaluation about a third slower.
     """
     nsub = int(p[P_NSUB])
     acc = np.empty(veh.shape[1])

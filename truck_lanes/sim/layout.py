@@ -130,7 +130,7 @@ OBS_VEHICLE_BOUNDS = ((-1.0, 1.0), (-2.0, 2.0), (-1.0, 1.0))
 -2), lane offset clipped to ±1."""
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obs_slot(i: int) -> int:
     """Index of the first input (Δs) of vehicle slot ``i``."""
     return OBS_EGO + OBS_PER_VEHICLE * i
