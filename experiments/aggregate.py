@@ -46,6 +46,7 @@ from experiments.loading import (
     NoRunsError,
     final_evaluations,
     load_evaluations,
+    shown,
 )
 
 DEFAULT_DOC = REPO / "docs" / "results.md"
@@ -69,7 +70,7 @@ def analyse_failures(data: pd.DataFrame, out: Path, *, force: bool = False) -> P
     out.mkdir(parents=True, exist_ok=True)
     analysed = []
     for row in final_evaluations(data).itertuples(index=False):
-        model = Path(str(row.run_dir)) / "final_model.zip"
+        model = shown(Path(str(row.run_dir)) / "final_model.zip")
         if not model.is_file():
             continue
         stem = out / f"failures_{row.env}_{row.agent}-{row.net}_seed{row.seed}"
@@ -82,7 +83,7 @@ def analyse_failures(data: pd.DataFrame, out: Path, *, force: bool = False) -> P
         collision_analysis.write_analysis([model], str(row.env), 1000, stem, sim_options)
     if not analysed:
         return None
-    return failure_summary.write_summary(out, out / "summary.md")
+    return failure_summary.write_summary(shown(out), shown(out) / "summary.md")
 
 
 def aggregate(

@@ -51,6 +51,14 @@ class NoRunsError(FileNotFoundError):
     """No ``evaluations.csv`` was found below the given roots."""
 
 
+def shown(path: Path) -> Path:
+    """``path`` relative to the repository when it lies inside it (for commands in outputs)."""
+    try:
+        return Path(path).resolve().relative_to(REPO)
+    except ValueError:
+        return Path(path)
+
+
 def variant_label(agent: str, net: str) -> str:
     """The paper's name of a variant, e.g. ``Agent1-CNN``."""
     return f"{agent.capitalize()}-{net.upper()}"

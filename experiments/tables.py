@@ -473,11 +473,11 @@ def runs_markdown(data: pd.DataFrame, repo: Path = REPO) -> str:
             run_dir.glob("model_*.zip"), key=lambda p: int(p.stem.split("_")[1])
         )
         try:
-            shown = run_dir.resolve().relative_to(repo)
+            where = run_dir.resolve().relative_to(repo)
         except ValueError:
-            shown = run_dir
+            where = run_dir
         command = (
-            f"`python -m truck_lanes.evaluate env={row.env} policy={shown / models[-1].name}`"
+            f"`python -m truck_lanes.evaluate env={row.env} policy={where / models[-1].name}`"
             if models
             else "(no model shipped)"
         )
