@@ -6,6 +6,7 @@ Examples::
     python -m truck_lanes.evaluate policy=stay env=overtake
     python -m truck_lanes.evaluate policy=random agent=agent2
     python -m truck_lanes.evaluate policy=results/runs/highway/agent2-cnn/seed0/final_model.zip
+    python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
@@ -45,6 +46,7 @@ from truck_lanes.cli_common import (
     resolve_env,
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
+from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.envs.truck_env import SCENARIOS
 
 
@@ -73,6 +75,8 @@ class EvaluateConfig:
     from the policy and env in ``out_dir``, never one that exists."""
     progress: bool = True
     """Show a progress line on a terminal."""
+    safety: bool = False
+    """Run the policy under the safety layer (``safety=on``, docs/safety.md)."""
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
@@ -151,6 +155,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
             ) from None
     summary_path, episodes_path = output_paths(cfg, scenario)
     check_writable_file(summary_path, "out")
+    if cfg.safety:
+        policy = SafetyLayer(policy)
     announce_compile()
     result = evaluate(
         policy, scenario, cfg.n_episodes, sim=sim, seed_base=cfg.seed_base, progress=cfg.progress
@@ -165,6 +171,7 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         "n_episodes": cfg.n_episodes,
         "seed_base": cfg.seed_base,
         "sim": repr(sim) if sim else "",
+        "safety": cfg.safety,
         "reference_collision_free": result.reference_collision_free,
         **result.as_row(),
     }

@@ -185,6 +185,8 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
+    safety: bool = False
+    """Train under the safety layer (``safety=on``: shielded learning, docs/safety.md)."""
     resume: bool = False
     """Continue the run in the run directory from its last checkpoint and replay buffer."""
     experiment_name: str = "default"

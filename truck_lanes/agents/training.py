@@ -74,7 +74,10 @@ def env_spec(cfg: RunConfig) -> EnvSpec:
 
 
 def make_env(cfg: RunConfig) -> gym.Env:
-    """The training env, ``gymnasium.make(env.id, agent=, sim=env.sim, reward=env.reward)``."""
+    """The training env, ``gymnasium.make(env.id, agent=, sim=env.sim, reward=env.reward)``.
+
+    With ``safety`` on, under :class:`~truck_lanes.envs.safety.SafetyWrapper`.
+    """
     import truck_lanes  # noqa: F401  (registers the Truck* ids)
 
     spec = env_spec(cfg)
@@ -83,7 +86,12 @@ def make_env(cfg: RunConfig) -> gym.Env:
         kwargs["sim"] = spec.sim
     if spec.reward:
         kwargs["reward"] = spec.reward
-    return gym.make(spec.env_id, **kwargs)
+    env = gym.make(spec.env_id, **kwargs)
+    if cfg.safety:
+        from truck_lanes.envs.safety import SafetyWrapper
+
+        env = SafetyWrapper(env)
+    return env
 
 
 def make_model(cfg: RunConfig, env: gym.Env | Any) -> DoubleDQN:

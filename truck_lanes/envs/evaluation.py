@@ -20,6 +20,7 @@ from gymnasium.utils import seeding
 
 from truck_lanes.envs.actions import ACTION_NAMES, action_table, decide
 from truck_lanes.envs.policies import Policy, reference_for
+from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, E_OFF, E_TIME
@@ -76,6 +77,9 @@ class EvalResult:
     wall_time: float
     """[s]"""
     episodes: EpisodeStats = field(repr=False)
+    interventions: dict[str, float] = field(default_factory=dict)
+    """Safety-layer interventions per episode, by kind; empty without the layer
+    (:class:`~truck_lanes.envs.safety.SafetyLayer`)."""
 
     def pi_histogram(self) -> np.ndarray:
         """Counts of p̃ over :data:`PI_HIST_EDGES`."""
@@ -95,6 +99,8 @@ class EvalResult:
             row[f"action_share/{name}"] = share
         for i, count in enumerate(self.pi_histogram()):
             row[f"pi_hist/{i}"] = float(count)
+        for kind, per_episode in self.interventions.items():
+            row[f"interventions/{kind}"] = per_episode
         row["wall_time"] = self.wall_time
         return row
 
@@ -113,6 +119,11 @@ class EvalResult:
             "  action shares              "
             + ", ".join(f"{k} {100 * v:.2f}%" for k, v in self.action_shares.items()),
         ]
+        if self.interventions:
+            lines.append(
+                "  safety interventions / ep. "
+                + ", ".join(f"{k} {v:.3f}" for k, v in self.interventions.items())
+            )
         return "\n".join(lines)
 
 
@@ -225,4 +236,7 @@ def evaluate(
         mean_speed=float(np.mean(ep.mean_speed)),
         wall_time=time.perf_counter() - t0,
         episodes=ep,
+        interventions=(
+            policy.interventions.per_episode() if isinstance(policy, SafetyLayer) else {}
+        ),
     )

@@ -1,0 +1,172 @@
+"""Baselines and the safety layer on the 1,000 evaluation episodes (docs/baselines.md).
+
+Run (from the repository root)::
+
+    python experiments/baselines.py [--episodes 1000] [--out results/baselines]
+
+Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
+Agent2-like), the lookahead planner (an oracle), and every shipped final model, each with the
+safety layer off and on. Shipped models are the archived 0.1 runs
+(``results/archive/v0.1/runs/*/*/*/final_model.zip``) and any 0.2 runs in ``results/runs/``;
+each is evaluated with the ``env.sim`` options of its own ``.hydra/config.yaml``, and the layer
+then senses what that model observes. Writes ``<out>.csv`` and ``<out>.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from truck_lanes.agents.policy import load_policy
+from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
+from truck_lanes.envs.evaluation import evaluate
+from truck_lanes.envs.policies import Policy, make_policy
+from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer
+
+MODEL_ROOTS = (Path("results/archive/v0.1/runs"), Path("results/runs"))
+PLANNER_HORIZON = {"highway": 8.0, "overtake": 15.0}
+"""[s]: 8 s covers a lane change and its pay-off; a pass of a slow car takes about 13 s."""
+
+
+def scripted(scenario: str) -> list[tuple[Policy, str]]:
+    """The drivers that are not trained models, with a note on each."""
+    horizon = PLANNER_HORIZON[scenario]
+    out: list[tuple[Policy, str]] = [
+        (make_policy("reference", scenario), "reference"),
+        (make_policy("stay", scenario), "scripted"),
+        (ScriptedDriver("agent1"), "scripted, observation only"),
+        (ScriptedDriver("agent2"), "scripted, observation only"),
+        (LookaheadPlanner("agent2", PlannerParams(horizon=horizon)), "oracle planner"),
+    ]
+    if scenario == "highway":
+        # Agent1's pass at IDM acceleration takes over 20 s: out of the overtaking horizon.
+        out.append((LookaheadPlanner("agent1", PlannerParams(horizon=horizon)), "oracle planner"))
+    return out
+
+
+def models() -> list[tuple[Path, str, dict[str, Any]]]:
+    """Every shipped final model, its name in the table, and its run's config."""
+    found = []
+    for root, version in zip(MODEL_ROOTS, ("0.1", "0.2"), strict=True):
+        for path in sorted(root.glob("*/*/*/final_model.zip")):
+            cfg = yaml.safe_load((path.parent / ".hydra" / "config.yaml").read_text())
+            name = f"{version} {path.parent.parent.name}/{path.parent.name}"
+            found.append((path, name, cfg))
+    return found
+
+
+def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any) -> dict:
+    """One table row: the harness's figures plus the interventions by kind."""
+    t0 = time.perf_counter()
+    r = evaluate(policy, scenario, n, sim=sim)
+    wall = time.perf_counter() - t0
+    ep = r.episodes
+    out = {
+        "scenario": scenario,
+        "policy": r.policy,
+        "kind": kind,
+        **extra,
+        "collision_free_%": 100 * r.collision_free,
+        "collisions": int(ep.collided.sum()),
+        "off_road": int(ep.off_road.sum()),
+        "performance_index": r.performance_index,
+        "mean_speed_m/s": r.mean_speed,
+        "near_collisions_per_episode": r.near_collisions,
+        "lane_change_share_%": 100
+        * sum(v for k, v in r.action_shares.items() if k in ("left", "right")),
+    }
+    for k in INTERVENTIONS:
+        out[f"interventions/{k}"] = r.interventions.get(k, np.nan)
+    if isinstance(policy, LookaheadPlanner):
+        out["ms_per_decision"] = 1000 * wall / max(policy.decisions, 1)
+    out["wall_s"] = wall
+    print(
+        f"{scenario:8s} {r.policy:45s} p̂ {100 * r.collision_free:6.2f} %  p̃ "
+        f"{r.performance_index:.4f}  {wall:6.1f} s",
+        flush=True,
+    )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--out", type=Path, default=Path("results/baselines"))
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    rows = []
+    shipped = models()
+    for scenario in ("highway", "overtake"):
+        for policy, kind in scripted(scenario):
+            for safety in (False, True):
+                if safety and isinstance(policy, LookaheadPlanner):
+                    continue  # the oracle needs no layer; it is collision-free by search
+                pol: Policy = SafetyLayer(policy) if safety else policy
+                rows.append(row(pol, scenario, args.episodes, None, kind, safety=safety))
+        for path, name, cfg in shipped:
+            if cfg["env"]["name"] != scenario:
+                continue
+            sim = cfg["env"].get("sim") or None
+            model = load_policy(path)
+            model.name = name
+            for safety in (False, True):
+                pol = SafetyLayer(model) if safety else model
+                rows.append(row(pol, scenario, args.episodes, sim, "trained model", safety=safety))
+    wall = time.perf_counter() - t0
+    df = pd.DataFrame(rows)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(args.out.with_suffix(".csv"), index=False)
+    args.out.with_suffix(".md").write_text(markdown(df, args, wall))
+    print(f"wrote {args.out.with_suffix('.csv')} and {args.out.with_suffix('.md')} in {wall:.0f} s")
+
+
+def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
+    """The tables of results/baselines.md."""
+    cmd = f"python experiments/baselines.py --episodes {args.episodes} --out {args.out}"
+    cols = [
+        "policy",
+        "safety",
+        "collision_free_%",
+        "collisions",
+        "off_road",
+        "performance_index",
+        "mean_speed_m/s",
+        "near_collisions_per_episode",
+        *[f"interventions/{k}" for k in INTERVENTIONS],
+    ]
+    md = [
+        "# Baselines and the safety layer\n",
+        f"Made by `{cmd}` in {wall:.0f} s ({args.episodes} evaluation episodes per row, the "
+        "same seeds for every row). p̃ is p̃_o in the overtaking case. Interventions are per "
+        "episode, by kind (docs/safety.md). The planner is an oracle (docs/baselines.md).\n",
+    ]
+    for scenario, part in df.groupby("scenario", sort=False):
+        md.append(f"\n## {scenario}\n")
+        md.append(part[cols].to_markdown(index=False, floatfmt=".3f"))
+        trained = part[part["kind"] == "trained model"]
+        if len(trained):
+            off, on = trained[~trained["safety"]], trained[trained["safety"]]
+            crashes_off = int((off["collisions"] + off["off_road"]).sum())
+            crashes_on = int((on["collisions"] + on["off_road"]).sum())
+            md.append(
+                f"\nTrained models ({len(off)}): {crashes_off} failed episodes without the "
+                f"layer, {crashes_on} with it; mean p̃ {off['performance_index'].mean():.4f} "
+                f"without, {on['performance_index'].mean():.4f} with.\n"
+            )
+        planners = part[part["ms_per_decision"].notna()] if "ms_per_decision" in part else []
+        for _, p in getattr(planners, "iterrows", lambda: [])():
+            md.append(
+                f"\n{p['policy']}: {p['ms_per_decision']:.2f} ms per decision "
+                f"(wall time over decisions, one batch), {p['wall_s']:.0f} s in all.\n"
+            )
+    return "\n".join(md) + "\n"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""Baseline drivers: the oracle planner and the observation-only scripted drivers
+(docs/baselines.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from truck_lanes.envs.actions import action_table, decide
+from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
+from truck_lanes.envs.truck_env import make_sim_params
+from truck_lanes.sim.layout import E_COLL, E_SET
+
+from .scenes import ROWS, scene, sim_with
+
+KEEP, BRAKE2, BRAKE9, ACCEL2, LEFT, RIGHT = range(6)
+
+
+def blocked_scene():
+    """A stopped car 45 m ahead, cars alongside on both sides: only braking hard saves it."""
+    return scene(
+        [(8.25 + 45.0 + 2.4, 1, 0.0), (0.0, 0, 25.0), (0.0, 2, 25.0)], desired=[0.0, 25.0, 25.0]
+    )
+
+
+def test_planner_brakes_when_braking_is_the_only_good_move() -> None:
+    sim = sim_with(blocked_scene())
+    planner = LookaheadPlanner("agent2")
+    assert planner.act(sim.observe(ROWS), sim, ROWS)[0] == BRAKE9
+
+
+@pytest.mark.parametrize("action", [KEEP, BRAKE2, LEFT, RIGHT])
+def test_in_that_scene_every_other_move_crashes(action: int) -> None:
+    # The premise of the test above, checked on the simulator itself.
+    sim = sim_with(blocked_scene())
+    table = action_table("agent2")
+    crashed = False
+    for t in range(8):
+        a = action if t == 0 else KEEP
+        lateral, accel = table.lateral[[a]], table.accel[[a]]
+        # After the first decision, the IDM (which brakes up to 9 m/s²) drives.
+        decide(sim, ROWS, lateral, accel, np.array([t > 0]))
+        crashed |= bool(sim.ego[0, E_COLL])
+    assert crashed
+
+
+def test_planner_overtakes_when_the_oncoming_lane_is_clear() -> None:
+    params = make_sim_params("overtake")
+    sc = scene([(8.25 + 20.0 + 2.4, 0, 15.0)], ego_lane=0, ego_speed=15.0)
+    sim = sim_with(sc, params, n_slots=3)
+    planner = LookaheadPlanner("agent2", PlannerParams(horizon=15.0))
+    table = action_table("agent2")
+    lanes = []
+    for _ in range(30):
+        a = planner.act(sim.observe(ROWS), sim, ROWS)
+        decide(sim, ROWS, table.lateral[a], table.accel[a], table.use_idm[a])
+        lanes.append(int(sim.ego[0, E_SET]))
+        assert not sim.ego[0, E_COLL]
+    # Out into the oncoming lane, past the car, and back.
+    assert 1 in lanes and lanes[-1] == 0
+    assert sim.veh[0, 0, 0] > sim.veh[0, 1, 0]
+
+
+def test_scripted_agent2_brakes_behind_a_close_slow_car() -> None:
+    sim = sim_with(scene([(8.25 + 15.0 + 2.4, 1, 15.0)]))
+    assert ScriptedDriver("agent2").act(sim.observe(ROWS), sim, ROWS)[0] == BRAKE9
+
+
+def test_scripted_drivers_change_lanes_early_when_the_next_lane_is_clear() -> None:
+    sim = sim_with(scene([(100.0, 1, 18.0)]))
+    obs = sim.observe(ROWS)
+    assert ScriptedDriver("agent2").act(obs, sim, ROWS)[0] in (LEFT, RIGHT)
+    assert ScriptedDriver("agent1").act(obs, sim, ROWS)[0] in (1, 2)
+
+
+def test_unknown_agent_is_named() -> None:
+    with pytest.raises(ValueError, match="agent='agent3'"):
+        LookaheadPlanner("agent3")
+    with pytest.raises(ValueError, match="agent='agent3'"):
+        ScriptedDriver("agent3")
