@@ -3,7 +3,12 @@
 Run::
 
     python experiments/collision_analysis.py MODEL.zip [MODEL.zip ...] --env highway \\
-        [--episodes 1000] [--out results/analysis/collisions_highway_agent2-cnn]
+        [--episodes 1000] [--out results/analysis/collisions_highway_agent2-cnn] \\
+        [--safety] [--own-sim]
+
+``--safety`` runs the models under the safety layer (docs/safety.md); ``--own-sim`` uses the
+``env.sim`` options of each model's ``.hydra/config.yaml`` (the 0.1 observation for the
+archived models).
 
 For each crash it records the other vehicle (ahead or behind, its lane and speed), whether a
 lane change was in progress, the ego's speed and its last three actions, and sorts it into
@@ -21,10 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import yaml
 
 from truck_lanes.agents.policy import load_policy
 from truck_lanes.envs.actions import ACTION_NAMES
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, run_episodes
+from truck_lanes.envs.policies import Policy
+from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.layout import (
@@ -42,9 +50,17 @@ from truck_lanes.sim.layout import (
 )
 
 
-def analyse(model: Path, env: str, n: int) -> tuple[pd.DataFrame, dict[str, int]]:
-    policy = load_policy(model)
-    params = make_sim_params(env)
+def analyse(
+    model: Path, env: str, n: int, safety: bool = False, own_sim: bool = False
+) -> tuple[pd.DataFrame, dict[str, int]]:
+    policy: Policy = load_policy(model)
+    if safety:
+        policy = SafetyLayer(policy)
+    sim_opts = None
+    if own_sim:
+        cfg = yaml.safe_load((model.parent / ".hydra" / "config.yaml").read_text())
+        sim_opts = cfg["env"].get("sim") or None
+    params = make_sim_params(env, sim_opts)
     names = ACTION_NAMES[policy.agent]
     last: dict[int, deque] = defaultdict(lambda: deque(maxlen=3))
     final: dict[str, BatchedSim] = {}
@@ -116,10 +132,14 @@ def main() -> None:
     ap.add_argument("--env", default="highway", choices=["highway", "overtake"])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--safety", action="store_true", help="under the safety layer")
+    ap.add_argument(
+        "--own-sim", action="store_true", help="the env.sim options of the model's .hydra config"
+    )
     args = ap.parse_args()
     frames, lines = [], []
     for model in args.models:
-        df, s = analyse(model, args.env, args.episodes)
+        df, s = analyse(model, args.env, args.episodes, args.safety, args.own_sim)
         frames.append(df)
         lines.append(
             f"- `{model}`: {s['crashes']} crashes and {s['off_road']} off-road ends "
@@ -131,7 +151,10 @@ def main() -> None:
         "",
         "Made by `python experiments/collision_analysis.py "
         + " ".join(map(str, args.models))
-        + f" --env {args.env} --episodes {args.episodes}`.",
+        + f" --env {args.env} --episodes {args.episodes}"
+        + (" --safety" if args.safety else "")
+        + (" --own-sim" if args.own_sim else "")
+        + "`.",
         "",
         *lines,
         "",
