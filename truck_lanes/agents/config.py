@@ -226,6 +226,8 @@ class RunConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
+    safety: bool = False
+    """Train under the safety layer (``safety=on``: shielded learning, docs/safety.md)."""
     resume: bool = False
     """Continue the run in the run directory from its last checkpoint and replay buffer."""
     experiment_name: str = "default"
