@@ -34,12 +34,10 @@ from truck_lanes.sim.layout import (
     V_V,
     V_V0,
     V_X,
-    car_idm,
     ego_extent,
-    ego_idm_towards,
-    neighbour_in_lane,
     overlaps_lane,
 )
+from truck_lanes.sim.leaders import car_idm, ego_idm_towards, neighbour_in_lane
 
 # Packed safety thresholds.
 (
