@@ -1,7 +1,8 @@
 """A tiny stand-in for the truck envs: same spaces and episode ends, random dynamics.
 
 Used by the agent tests so they do not depend on the simulator. ``TruckStub-v0`` has the
-observation space of SPEC §4 (Box(27), float32), Discrete(3) or Discrete(6) actions, and
+observation space of docs/environments.md (Box(27), float32), Discrete(3) or Discrete(6)
+actions, and
 episodes of about 40 steps that end either ``terminated`` (a "crash", reward -10) or
 ``truncated`` (the "800 m" success).
 """

@@ -27,6 +27,8 @@ def trained(net: str) -> DoubleDQN:
         buffer_size=5000,
         learning_starts=100,
         seed=0,
+        # Only the learned weights and the filled buffer are used: no compile needed.
+        compile_update=False,
     )
     m.learn(300)
     return m
@@ -64,7 +66,7 @@ def one_update(m: DoubleDQN, mm_dtype, idx):
 @pytest.mark.parametrize("net", ["fcnn", "cnn"])
 def test_one_bf16_update_stays_within_the_stated_tolerance_of_fp32(net):
     m = trained(net)
-    idx = th.randint(m.replay_buffer.stored_size(), (32,), generator=th.Generator().manual_seed(1))  # type: ignore[union-attr]
+    idx = th.randint(m.replay_buffer.size(), (32,), generator=th.Generator().manual_seed(1))  # type: ignore[union-attr]
     before = m._flat.flat.clone()
     flat32, sq32, loss32 = one_update(m, None, idx)
     flat16, sq16, loss16 = one_update(m, th.bfloat16, idx)

@@ -89,7 +89,7 @@ def test_double_dqn_on_the_lean_vec_env_keeps_its_replay_rule():
     m.learn(100)
     # Every episode ends truncated after 10 steps; the paper's rule drops each last one.
     assert m.replay_buffer.n_dropped == 10  # type: ignore[union-attr]
-    assert m.replay_buffer.stored_size() == 90  # type: ignore[union-attr]
+    assert m.replay_buffer.size() == 90  # type: ignore[union-attr]
 
 
 def test_rejects_several_envs_and_dict_spaces():

@@ -76,7 +76,8 @@ def test_truck_lane_change_completes_in_2_to_3_s_without_overshoot(v: float) -> 
     ok = (np.abs(y_front - target) < 0.1) & (np.abs(heading) < 0.01)
     last_bad = np.nonzero(~ok)[0][-1]
     assert last_bad + 1 < len(t), "never settled"
-    t_complete = t[last_bad + 1]  # SPEC §1: from then on within 0.1 m and 0.01 rad
+    # Complete: from then on within 0.1 m and 0.01 rad (docs/simulator.md, lateral control).
+    t_complete = t[last_bad + 1]
     assert 2.0 <= t_complete <= 3.0, f"lane change took {t_complete:.2f} s at {v} m/s"
     overshoot = y_front.max() - target
     assert overshoot < 0.1, f"front axle overshot the target centreline by {overshoot:.3f} m"

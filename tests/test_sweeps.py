@@ -103,7 +103,7 @@ def test_paper_highway_grid(tmp_path: Path) -> None:
     for j in jobs:
         assert j["env"] == "highway"
         assert j["dir"] == f"multirun/paper_highway/highway/{j['agent']}-{j['net']}/seed{j['seed']}"
-        # Paper: 2M steps, 3M for Agent2-FCNN (SPEC §7).
+        # Paper: 2M steps, 3M for Agent2-FCNN (docs/training.md).
         expected = 3_000_000 if (j["agent"], j["net"]) == ("agent2", "fcnn") else 2_000_000
         assert j["total_timesteps"] == expected
         assert j["resume"] is True
@@ -154,7 +154,8 @@ def test_command_line_narrows_a_sweep(tmp_path: Path) -> None:
 
 
 def test_experiments_do_not_choose_a_launcher() -> None:
-    # SPEC §9: the launcher belongs in the primary config or on the command line.
+    # The launcher belongs in the primary config or on the command line (docs/training.md,
+    # "Facts measured on the development machine").
     for name in ("paper_highway", "paper_overtake", "bf16_check"):
         cfg = yaml.safe_load((CONF / "experiment" / f"{name}.yaml").read_text())
         defaults = cfg.get("defaults", [])

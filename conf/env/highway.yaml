@@ -1,3 +1,3 @@
-# Three-lane highway (SPEC §3).
+# Three-lane highway (docs/simulator.md, "Scenarios").
 name: highway
 id: TruckHighway-v0

@@ -1,3 +1,3 @@
-# Two-lane road with oncoming traffic (SPEC §3).
+# Two-lane road with oncoming traffic (docs/simulator.md, "Scenarios").
 name: overtake
 id: TruckOvertake-v0

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's highway study (Hoel et al. 2018, Sect. IV-A, Table II; SPEC §7-§8):
+# The paper's highway study (Hoel et al. 2018, Sect. IV-A, Table II; docs/training.md, docs/results.md):
 # 5 seeds x {Agent1, Agent2} x {FCNN, CNN} = 20 runs of 2M steps (3M for Agent2-FCNN, set by
 # conf/agent_net/agent2_fcnn.yaml), each evaluated every 50k steps on 1,000 episodes.
 #
@@ -7,7 +7,7 @@
 #
 # Runs land in multirun/paper_highway/highway/<agent>-<net>/seed<k>/ (docs/CONTRACTS.md).
 # Choose the launcher on the command line (hydra/launcher=local or =slurm, docs/sweeps.md),
-# never here (SPEC §9). A command-line value replaces the swept one, e.g.
+# never here (docs/training.md, "Facts measured on the development machine"). A command-line value replaces the swept one, e.g.
 # `... -m experiment=paper_highway agent=agent2 net=fcnn seed=3` reruns a single run.
 defaults:
   - override /env: highway

@@ -1,4 +1,4 @@
-"""Agents of the paper: Double DQN with the FCNN or the vehicle CNN (SPEC §7).
+"""Agents of the paper: Double DQN with the FCNN or the vehicle CNN (docs/training.md).
 
 Layer: imports ``truck_lanes.envs`` and ``truck_lanes.sim`` at most, never Hydra.
 """

@@ -1,4 +1,4 @@
-"""Replay memory with the paper's rule for the end of a successful episode (SPEC §7).
+"""Replay memory with the paper's rule for the end of a successful episode (docs/training.md).
 
 The paper (§II-C.3): "at the end of a successful episode, the future discounted return was 0.
 To avoid that the agent learned this, the last experience e_end was not stored in the

@@ -1,11 +1,11 @@
-"""Schemas of a training run, as plain dataclasses (SPEC §7; no Hydra import here).
+"""Schemas of a training run, as plain dataclasses (docs/training.md; no Hydra import here).
 
 ``truck_lanes.run`` registers :class:`RunConfig` in Hydra's ConfigStore, so a typo or a value
 of the wrong type in any override fails when the config is composed. The checks that types
 cannot express (allowed names, ranges) run in ``__post_init__``, which
 ``OmegaConf.to_object`` calls when ``train`` converts the composed config.
 
-The defaults are the paper's (Table II of Hoel et al. 2018, SPEC §7).
+The defaults are the paper's (Table II of Hoel et al. 2018, docs/training.md).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _positive(name: str, value: float, *, zero_ok: bool = False) -> None:
 
 @dataclass
 class AgentConfig:
-    """Which agent of the paper: its action space (SPEC §4)."""
+    """Which agent of the paper: its action space (docs/environments.md)."""
 
     name: str = "agent2"
     """"agent1" (lane changes, IDM speed; 3 actions) or "agent2" (lane and speed; 6)."""
@@ -43,7 +43,7 @@ class AgentConfig:
 
 @dataclass
 class NetConfig:
-    """The Q-network (SPEC §7)."""
+    """The Q-network (docs/training.md)."""
 
     name: str = "cnn"
     """"fcnn" (27→512→512→n) or "cnn" (VehicleConvExtractor, then the 64-unit head)."""
@@ -95,7 +95,7 @@ class EnvConfig:
 
 @dataclass
 class TrainConfig:
-    """Double DQN hyperparameters (paper Table II, SPEC §7).
+    """Double DQN hyperparameters (paper Table II, docs/training.md).
 
     The defaults are the one source of the paper's values: DoubleDQN takes its own defaults
     from here.
@@ -197,7 +197,7 @@ class ReplayConfig:
 
 @dataclass
 class EvalConfig:
-    """Periodic greedy evaluation (SPEC §6)."""
+    """Periodic greedy evaluation (docs/environments.md, "Policies and evaluation")."""
 
     freq: int = 50_000
     """Env steps between evaluations."""
@@ -235,9 +235,11 @@ class RunConfig:
     device: str = "cpu"
     """Torch device: cpu, cuda or cuda:<n> (one that this torch cannot use fails at start)."""
     torch_threads: int = 1
-    """Torch intra-op threads; 1 is fastest for these small nets (SPEC §9)."""
+    """Torch intra-op threads; 1 is fastest for these small nets (docs/training.md,
+    "Facts measured on the development machine")."""
     flush_denormal: bool = True
-    """Flush subnormal floats to zero (SPEC §9: RMSProp's averages decay into them)."""
+    """Flush subnormal floats to zero (RMSProp's averages decay into them;
+    docs/training.md, "Facts measured on the development machine")."""
     progress_interval_s: float = 30.0
     """Seconds between progress lines."""
     verbose: int = 0

@@ -1,4 +1,4 @@
-"""Q-network architectures of the paper (SPEC §7, paper §II-C.2).
+"""Q-network architectures of the paper (docs/training.md, paper §II-C.2).
 
 Two networks map the 27-float observation to one Q-value per action:
 

@@ -18,7 +18,7 @@ from stable_baselines3 import DQN
 from truck_lanes.agents.dqn import DoubleDQN
 
 AGENT_BY_N_ACTIONS = {3: "agent1", 6: "agent2"}
-"""The action-space size identifies the agent (SPEC §4)."""
+"""The action-space size identifies the agent (docs/environments.md)."""
 
 
 class SB3Policy:

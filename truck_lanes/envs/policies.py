@@ -33,7 +33,7 @@ class Policy(Protocol):
 
 
 class ReferencePolicy:
-    """IDM + MOBIL (SPEC §5) as Agent1 actions; IDM alone when ``lane_changes`` is off.
+    """IDM + MOBIL (docs/simulator.md, "MOBIL") as Agent1 actions; IDM alone without lane changes.
 
     Args:
         lane_changes: ``False`` gives the overtaking case's IDM-only reference.

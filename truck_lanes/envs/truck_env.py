@@ -29,7 +29,7 @@ SCENARIOS = SCENARIO_KINDS
 
 @dataclass(frozen=True)
 class RewardParams:
-    """Reward terms of the paper (Sect. II-C); the terms add up (SPEC §4 D)."""
+    """Reward terms of the paper (Sect. II-C); the terms add up (docs/environments.md)."""
 
     progress_scale: float = 25.0
     """Δd_max = Δt·v_max: the progress reward is Δd / Δd_max [m]."""

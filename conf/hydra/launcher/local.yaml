@@ -1,6 +1,6 @@
 # Local parallel sweeps: one process per run via joblib (loky backend), hydra-joblib-launcher.
 #   python -m truck_lanes.run -m experiment=paper_highway hydra/launcher=local [hydra.launcher.n_jobs=4]
-# Each run trains with one torch thread (SPEC §9: two single-thread runs scale almost perfectly
+# Each run trains with one torch thread (docs/training.md, "Facts measured on the development machine": two single-thread runs scale almost perfectly
 # on two cores), so n_jobs should be at most the number of free cores.
 defaults:
   - joblib

@@ -11,10 +11,10 @@ partition: null
 # Account to charge (sbatch --account); null = your default account.
 account: null
 # Wall-clock limit per run [min] (sbatch --time). A 2M-step CNN run takes 1-2 h and the 3M-step
-# Agent2-FCNN run about 3 h on one core of the development machine (SPEC §9 rates); the limit
+# Agent2-FCNN run about 3 h on one core of the development machine (rates in docs/training.md); the limit
 # leaves room for slower nodes.
 timeout_min: 720
-# One core per run: training is single-threaded (SPEC §9).
+# One core per run: training is single-threaded (docs/training.md, "Facts measured on the development machine").
 cpus_per_task: 1
 # Memory per run [GB]: the 500k-transition replay buffer takes about 0.1 GB, torch + numba
 # about 1 GB.
