@@ -23,11 +23,17 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from truck_lanes.agents.policy import load_policy
-from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
-from truck_lanes.envs.evaluation import evaluate
-from truck_lanes.envs.policies import Policy, make_policy
-from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer
+from truck_lanes.agents import load_policy
+from truck_lanes.envs import (
+    INTERVENTIONS,
+    LookaheadPlanner,
+    PlannerParams,
+    Policy,
+    SafetyLayer,
+    ScriptedDriver,
+    evaluate,
+    make_policy,
+)
 
 MODEL_ROOTS = (Path("results/archive/v0.1/runs"), Path("results/runs"))
 PLANNER_HORIZON = {"highway": 8.0, "overtake": 15.0}

@@ -39,7 +39,8 @@ from typing import Any
 
 import pandas as pd
 import yaml
-from run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
+
+from experiments.run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
 
 REPO = Path(__file__).resolve().parents[1]
 ENVS = ("highway", "overtake")

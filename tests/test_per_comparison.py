@@ -11,10 +11,9 @@ import pandas as pd
 import pytest
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "experiments"))
+from experiments import per_comparison as pc
 
-import per_comparison as pc  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STEPS = [50_000 * k for k in range(1, 9)]
@@ -105,7 +104,8 @@ def test_cli_writes_figures(roots, tmp_path):
     proc = subprocess.run(
         [
             sys.executable,
-            str(REPO / "experiments" / "per_comparison.py"),
+            "-m",
+            "experiments.per_comparison",
             "--uniform",
             str(uni),
             "--per",
@@ -116,6 +116,7 @@ def test_cli_writes_figures(roots, tmp_path):
         capture_output=True,
         text=True,
         check=False,
+        cwd=REPO,
     )
     assert proc.returncode == 0, proc.stderr
     assert "7 of 12 runs found" in proc.stderr

@@ -179,5 +179,8 @@ def test_replay_uniform_smoke_run_is_bit_for_bit_the_one_from_before_per(tmp_pat
     assert res.returncode == 0, res.stderr[-3000:]
     with (tmp_path / "evaluations.csv").open() as f:
         rows = [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
-    assert rows == base["evaluations"]
+    # Since the final step is evaluated too (docs/runs.md), the run has one row more, at 2,500.
+    n = len(base["evaluations"])
+    assert rows[:n] == base["evaluations"]
+    assert [r["timesteps"] for r in rows[n:]] == ["2500"]
     assert policy_digest(tmp_path / "final_model.zip") == base["policy_sha256"]

@@ -417,7 +417,9 @@ def test_help_describes_groups_and_fields_without_internal_ones() -> None:
     res = cli("run", "--help")
     assert res.returncode == 0
     assert "agent_net:" not in res.stdout and "  agent: agent1, agent2" in res.stdout
-    assert "experiment: paper_highway, paper_overtake, smoke" in res.stdout
+    experiment_line = next(ln for ln in res.stdout.splitlines() if "experiment:" in ln)
+    for name in ("paper_highway", "paper_overtake", "smoke"):
+        assert name in experiment_line
     assert "train.learning_rate=0.00025  RMSProp learning rate" in res.stdout
     ev = cli("evaluate", "--help")
     assert ev.returncode == 0 and "force=False" in ev.stdout and "out=None" in ev.stdout

@@ -51,6 +51,7 @@ RECORDER = textwrap.dedent(
             "num": hc.job.num,
             "pid": os.getpid(),
             "launcher": hc.runtime.choices["hydra/launcher"],
+            "launcher_cfg": OmegaConf.to_container(hc.launcher),
         }
         out = Path(hc.runtime.output_dir)
         (out / "job.json").write_text(json.dumps(record))
@@ -134,12 +135,7 @@ def test_paper_overtake_grid_with_the_local_joblib_launcher(tmp_path: Path) -> N
     launcher_pid = int((tmp_path / "launcher_pid.txt").read_text())
     assert launcher_pid not in {j["pid"] for j in jobs}
     assert 1 <= len({j["pid"] for j in jobs}) <= 2
-    hydra_yaml = yaml.safe_load(
-        (
-            tmp_path / "multirun/paper_overtake/overtake/agent1-cnn/seed0/.hydra/hydra.yaml"
-        ).read_text()
-    )
-    launcher = hydra_yaml["hydra"]["launcher"]
+    launcher = jobs[0]["launcher_cfg"]
     assert launcher["_target_"].endswith("JoblibLauncher")
     assert launcher["n_jobs"] == 2
 

@@ -2,6 +2,7 @@
 
 from truck_lanes import ENV_IDS
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide, episode_end
+from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
 from truck_lanes.envs.evaluation import (
     EVAL_SEED_BASE,
     PI_HIST_EDGES,
@@ -10,7 +11,8 @@ from truck_lanes.envs.evaluation import (
     evaluate,
     run_episodes,
 )
-from truck_lanes.envs.policies import make_policy
+from truck_lanes.envs.policies import Policy, make_policy
+from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer, SafetyParams, SafetyWrapper
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
     RewardParams,
@@ -25,11 +27,19 @@ __all__ = [
     "AGENTS",
     "ENV_IDS",
     "EVAL_SEED_BASE",
+    "INTERVENTIONS",
     "PI_HIST_EDGES",
     "SCENARIOS",
     "EpisodeStats",
     "EvalResult",
+    "LookaheadPlanner",
+    "PlannerParams",
+    "Policy",
     "RewardParams",
+    "SafetyLayer",
+    "SafetyParams",
+    "SafetyWrapper",
+    "ScriptedDriver",
     "TruckEnv",
     "TruckHighwayEnv",
     "TruckOvertakeEnv",
