@@ -1,4 +1,4 @@
-"""Top-down rendering of a :class:`~truck_lanes.sim.core.Scene` (GitHub issue #2, item 4).
+"""Top-down rendering of a :class:`~truck_lanes.sim.core.Scene` (docs/environments.md).
 
 The view follows the paper's Fig. 1: the ego truck-semitrailer in green (tractor) and black
 (semitrailer), the passenger cars as boxes and arrows for the velocities. It adds the ego's
