@@ -32,12 +32,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from bench_training import run_config  # the sibling script: one home for the bench's model
 from stable_baselines3.common.callbacks import BaseCallback
 
 import truck_lanes  # noqa: F401  (registers the envs)
-from truck_lanes.agents import DoubleDQN, PaperReplayBuffer, net_policy_kwargs
-from truck_lanes.agents.dqn import RMSPROP_KWARGS
+from truck_lanes.agents import DoubleDQN, PaperReplayBuffer, training
 from truck_lanes.agents.per import PrioritizedReplayBuffer
+from truck_lanes.agents.vec_env import wrap_single_env
 
 OBS = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
 ACT = gym.spaces.Discrete(6)
@@ -64,23 +65,13 @@ class Timer(BaseCallback):
 
 
 def make_model(variant: str, warmup: int) -> DoubleDQN:
-    pk = net_policy_kwargs("cnn")
-    pk["optimizer_class"] = th.optim.RMSprop
-    pk["optimizer_kwargs"] = dict(RMSPROP_KWARGS)
-    kw: dict[str, Any] = dict(
-        env=gym.make("TruckHighway-v0", agent="agent2"),
-        policy_kwargs=pk,
-        buffer_size=100_000,
-        learning_starts=warmup,
-        seed=0,
-        device="cpu",
-        compile_update=variant != "uniform_autograd",
-    )
-    if variant == "uniform_autograd":
-        kw["manual_grad"] = False
+    """The model ``python -m truck_lanes.run`` builds (bench_training's composed config)."""
+    overrides = [f"train.compile_update={str(variant != 'uniform_autograd').lower()}"]
     if variant == "per":
-        kw["replay_buffer_class"] = PrioritizedReplayBuffer
-    return DoubleDQN(**kw)
+        overrides.append("replay=per")
+    cfg = run_config("cnn", warmup, *overrides)
+    extra = {"manual_grad": False} if variant == "uniform_autograd" else {}
+    return training.make_model(cfg, wrap_single_env(training.make_env(cfg)), **extra)
 
 
 def train_rate(variant: str, steps: int, warmup: int) -> float:

@@ -51,6 +51,7 @@ from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.dqn import paper_policy_kwargs
 from truck_lanes.agents.networks import net_policy_kwargs
 from truck_lanes.agents.training import make_env, make_model
+from truck_lanes.agents.vec_env import wrap_single_env
 from truck_lanes.envs.evaluation import evaluate
 from truck_lanes.run import CONFIG_PATH
 
@@ -140,16 +141,40 @@ def stock_dqn(cfg: RunConfig, env: Any) -> DQN:
     )
 
 
-def run(kind: str, net: str, impl: str, steps: int, warmup: int) -> tuple[float, Any]:
-    """Train steps/s of one kind of model, timed after learning starts (and any compile)."""
+def run(
+    kind: str, net: str, impl: str, steps: int, warmup: int, eps: float | None = None
+) -> tuple[float, Any]:
+    """Train steps/s of one kind of model, timed after learning starts (and any compile).
+
+    Args:
+        kind: ``"stock"`` (SB3's DQN), ``"double_dqn"`` (the hand-written update,
+            uncompiled), ``"double_dqn_autograd"`` (SB3's autograd update) or
+            ``"double_dqn_compiled[_lean][_bf16]"``: the compiled update, on SB3's
+            ``DummyVecEnv`` or, with ``_lean``, on the training run's ``SingleEnvVecEnv``;
+            ``_bf16`` adds ``train.precision=bf16``.
+        net: ``"cnn"`` or ``"fcnn"``.
+        impl: The CNN's implementation for stock SB3 (``"conv1d"`` or ``"linear"``).
+        steps: Timed env steps.
+        warmup: ``learning_starts`` of the bench.
+        eps: A fixed ε for the whole run (None: the paper's schedule, ε ≈ 1 here).
+    """
+    overrides = [f"net.conv_impl={impl}"] if kind == "stock" else []
+    if eps is not None:
+        overrides += [f"train.exploration_initial_eps={eps}", f"train.exploration_final_eps={eps}"]
     if kind == "stock":
-        cfg = run_config(net, warmup, f"net.conv_impl={impl}")
+        cfg = run_config(net, warmup, *overrides)
         model: DQN = stock_dqn(cfg, make_env(cfg))
+        if eps is not None:
+            model.exploration_schedule = lambda _progress: eps
     else:
-        compile_update = kind == "double_dqn_compiled"
-        cfg = run_config(net, warmup, f"train.compile_update={str(compile_update).lower()}")
+        compiled = kind.startswith("double_dqn_compiled")
+        overrides.append(f"train.compile_update={str(compiled).lower()}")
+        if kind.endswith("_bf16"):
+            overrides.append("train.precision=bf16")
+        cfg = run_config(net, warmup, *overrides)
         extra = {"manual_grad": False} if kind == "double_dqn_autograd" else {}
-        model = make_model(cfg, make_env(cfg), **extra)
+        env = wrap_single_env(make_env(cfg)) if "_lean" in kind else make_env(cfg)
+        model = make_model(cfg, env, **extra)
     # The timer starts 200 updates after learning starts: past any compile.
     timer = Timer(warmup + 200)
     model.learn(warmup + 200 + steps, callback=timer)

@@ -16,13 +16,16 @@ it, under ``--out``:
 - ``dips.md`` / ``.csv`` and ``figures/target_update_dips.png``: when the collision-free dips
   fall relative to the target-network updates (:mod:`experiments.dips`), for both versions;
 - ``evaluations_all.csv``, ``runs.md`` and ``figures/*.png`` (paper Figs. 4-9);
+- ``per/``: prioritized against uniform replay for Agent2-CNN (:mod:`experiments.per_comparison`),
+  the PER runs from ``--per`` (default ``results/runs_per``) beside the uniform runs of the same
+  seeds below the roots; runs still missing are "pending" rows;
 - ``analysis/``: each shipped final model's failed evaluation episodes, replayed and classified
   (:mod:`experiments.collision_analysis`), and their summary by pattern
   (:mod:`experiments.failure_summary`). A model whose analysis is newer than the model is not
   replayed again (``--force-analysis`` replays all, ``--no-analysis`` none).
 
 and the generated blocks of ``--docs`` (``table2``, ``late``, ``before_after``, ``dips``,
-``failures``; a block the document lacks is skipped). Runs of the ``smoke`` experiment are
+``failures``, ``per``; a block the document lacks is skipped). Runs of the ``smoke`` experiment are
 left out (``--exclude-experiment``).
 """
 
@@ -36,11 +39,12 @@ from pathlib import Path
 import pandas as pd
 
 from experiments import dips as dips_mod
-from experiments import figures, tables
+from experiments import figures, per_comparison, tables
 from experiments.loading import (
     ARCHIVE_ROOT,
     DEFAULT_EXCLUDED,
     DEFAULT_ROOTS,
+    PER_ROOT,
     REPO,
     RESULTS,
     NoRunsError,
@@ -48,6 +52,7 @@ from experiments.loading import (
     load_evaluations,
     shown,
 )
+from experiments.run_dirs import check_roots
 
 DEFAULT_DOC = REPO / "docs" / "results.md"
 FIGURES = figures.FIGURES
@@ -97,6 +102,7 @@ def aggregate(
     analysis: bool = False,
     force_analysis: bool = False,
     exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED,
+    per: Path | None = None,
 ) -> pd.DataFrame:
     """Regenerate every output from the run directories below ``roots``.
 
@@ -110,6 +116,8 @@ def aggregate(
         analysis: Whether to replay and classify the final models' failures.
         force_analysis: Replay every model, also those already analysed.
         exclude_experiments: Experiments whose runs are left out (default: ``smoke``).
+        per: The prioritized-replay runs, compared with the uniform runs below ``roots``
+            (None: no comparison).
 
     Returns:
         The Table II DataFrame.
@@ -162,6 +170,10 @@ def aggregate(
         figures.make_figures(data, out / "figures", band)
         dips_mod.plot_dips(evals, out / "figures" / DIPS_FIGURE)
 
+    if per is not None:
+        per_table = per_comparison.compare(roots, per, out / "per", figures=figures_on)
+        blocks["per"] = per_comparison.table_markdown(per_table)
+
     if analysis:
         summary = analyse_failures(data, out / "analysis", force=force_analysis)
         if summary is not None:
@@ -200,6 +212,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="the envs 0.1 runs for the before/after table (default: results/archive/v0.1/runs)",
     )
     parser.add_argument(
+        "--per",
+        type=Path,
+        default=PER_ROOT,
+        help="the prioritized-replay runs (default: results/runs_per)",
+    )
+    parser.add_argument("--no-per", action="store_true", help="skip the PER comparison")
+    parser.add_argument(
         "--band", choices=("minmax", "std"), default="minmax", help="band around the mean"
     )
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
@@ -224,6 +243,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     roots = args.roots or list(DEFAULT_ROOTS)
     try:
+        # Roots named on the command line must exist; the defaults may not exist yet.
+        check_roots(args.roots)
         table = aggregate(
             roots,
             args.out,
@@ -234,8 +255,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             analysis=not args.no_analysis,
             force_analysis=args.force_analysis,
             exclude_experiments=[e for e in (args.exclude_experiment or DEFAULT_EXCLUDED) if e],
+            per=None if args.no_per else args.per,
         )
-    except NoRunsError as err:
+    except (NoRunsError, NotADirectoryError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     n_cells = int((table["n_seeds"] > 0).sum())

@@ -22,6 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "results"
 DEFAULT_ROOTS = (RESULTS / "runs",)
 """Where the runs of the current envs are looked for when no root is given."""
+PER_ROOT = RESULTS / "runs_per"
+"""The prioritized-replay runs (issue 12), kept apart from the grid's uniform runs."""
 ARCHIVE_ROOT = RESULTS / "archive" / "v0.1" / "runs"
 """The runs of envs 0.1, the "before" of the before/after table."""
 DEFAULT_EXCLUDED = ("smoke",)
@@ -97,6 +99,15 @@ def load_evaluations(
                 warnings.warn(f"skipping {run_dir}: {err}", stacklevel=2)
                 continue
             if info.experiment in excluded:
+                continue
+            # The key has no replay or safety: a PER or shielded run would pass for a grid seed.
+            if info.replay != "uniform" or info.record.get("safety"):
+                warnings.warn(
+                    f"skipping {run_dir}: not a grid run (replay {info.replay!r}, safety "
+                    f"{bool(info.record.get('safety'))}); PER runs are compared by "
+                    "experiments.per_comparison",
+                    stacklevel=2,
+                )
                 continue
             try:
                 frame = pd.read_csv(run_dir / EVALUATIONS_CSV)

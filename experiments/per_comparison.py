@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    python experiments/per_comparison.py [--uniform results/runs] [--per results/runs_per]
+    python -m experiments.per_comparison [--uniform results/runs] [--per results/runs_per]
         [--out results/per] [--seeds 0 1 2]
 
 The PER runs come from the ``per`` experiment (``conf/experiment/per.yaml``)::
@@ -40,9 +40,9 @@ from typing import Any
 import pandas as pd
 import yaml
 
+from experiments.loading import DEFAULT_ROOTS, PER_ROOT, RESULTS
 from experiments.run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
 
-REPO = Path(__file__).resolve().parents[1]
 ENVS = ("highway", "overtake")
 AGENT, NET = "agent2", "cnn"
 SEEDS = (0, 1, 2)
@@ -88,18 +88,10 @@ def run_config(run_dir: Path) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
-def replay_of(config: Mapping[str, Any]) -> str:
-    """Which replay a run used; runs from before the ``replay`` group are uniform."""
-    node = config.get("replay")
-    if isinstance(node, Mapping) and isinstance(node.get("name"), str):
-        return str(node["name"])
-    return "uniform"
-
-
-def load_runs(root: Path, replay: str, seeds: Sequence[int] = SEEDS) -> list[Run]:
-    """The Agent2-CNN runs of ``seeds`` below ``root`` that used ``replay``."""
+def load_runs(roots: Path | Sequence[Path], replay: str, seeds: Sequence[int] = SEEDS) -> list[Run]:
+    """The Agent2-CNN runs of ``seeds`` below ``roots`` that used ``replay``."""
     runs: list[Run] = []
-    for run_dir in find_run_dirs([root]):
+    for run_dir in find_run_dirs([roots] if isinstance(roots, Path) else roots):
         try:
             info = read_run_info(run_dir)
         except ValueError as err:
@@ -109,13 +101,13 @@ def load_runs(root: Path, replay: str, seeds: Sequence[int] = SEEDS) -> list[Run
             continue
         if info.experiment == "smoke":
             continue
-        config = run_config(run_dir)
-        if replay_of(config) != replay:
+        if info.replay != replay:
             warnings.warn(
-                f"skipping {run_dir}: replay {replay_of(config)!r}, expected {replay!r}",
+                f"skipping {run_dir}: replay {info.replay!r}, expected {replay!r}",
                 stacklevel=2,
             )
             continue
+        config = run_config(run_dir)
         frame = pd.read_csv(run_dir / EVALUATIONS_CSV)
         if frame.empty or "timesteps" not in frame.columns:
             continue
@@ -301,7 +293,7 @@ def plot_case(runs: list[Run], env: str, path: Path) -> Path:
 
 
 def compare(
-    uniform_root: Path,
+    uniform_root: Path | Sequence[Path],
     per_root: Path,
     out: Path,
     seeds: Sequence[int] = SEEDS,
@@ -323,9 +315,9 @@ def compare(
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--uniform", type=Path, default=REPO / "results" / "runs")
-    p.add_argument("--per", type=Path, default=REPO / "results" / "runs_per")
-    p.add_argument("--out", type=Path, default=REPO / "results" / "per")
+    p.add_argument("--uniform", type=Path, default=DEFAULT_ROOTS[0])
+    p.add_argument("--per", type=Path, default=PER_ROOT)
+    p.add_argument("--out", type=Path, default=RESULTS / "per")
     p.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     p.add_argument("--no-figures", action="store_true")
     a = p.parse_args(argv)

@@ -56,6 +56,8 @@ class RunInfo:
             e.g. ``"paper_highway"`` or ``"smoke"``), or ``None`` when not recorded.
         record: The run's ``run.json`` content (read, or synthesized for older runs).
         synthesized: Whether ``record`` was synthesized (no ``run.json`` in the folder).
+        replay: ``"uniform"`` (the paper's replay, also every run from before the ``replay``
+            group) or ``"per"``; from ``run.json``, else from ``.hydra/config.yaml``.
     """
 
     path: Path
@@ -66,6 +68,7 @@ class RunInfo:
     experiment: str | None = None
     record: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     synthesized: bool = True
+    replay: str = "uniform"
 
     @property
     def status(self) -> str | None:
@@ -185,6 +188,9 @@ def _from_config_yaml(run_dir: Path) -> dict[str, Any]:
     experiment = data.get("experiment_name")
     if isinstance(experiment, str) and "${" not in experiment:
         out["experiment"] = experiment
+    replay = _name_of(data.get("replay"))
+    if replay is not None:
+        out["replay"] = replay
     return out
 
 
@@ -262,10 +268,10 @@ def synthesize_run_json(run_dir: Path) -> dict[str, Any]:
             "run.json, no .hydra/hydra.yaml or .hydra/config.yaml names it, and the path "
             "does not follow <env>/<agent>-<net>/seed<k> (docs/CONTRACTS.md)"
         )
-    config = _load_yaml(run_dir / ".hydra" / "config.yaml")
-    config = config if isinstance(config, Mapping) else {}
-    env_node = config.get("env") if isinstance(config.get("env"), Mapping) else {}
-    train = config.get("train") if isinstance(config.get("train"), Mapping) else {}
+    loaded = _load_yaml(run_dir / ".hydra" / "config.yaml")
+    config: Mapping[str, Any] = loaded if isinstance(loaded, Mapping) else {}
+    env_node: Mapping[str, Any] = config["env"] if isinstance(config.get("env"), Mapping) else {}
+    train: Mapping[str, Any] = config["train"] if isinstance(config.get("train"), Mapping) else {}
     scenario = _normalise_env(str(info["env"]))
     agent = str(info["agent"]).lower()
     log = _from_run_log(run_dir)
@@ -299,6 +305,8 @@ def synthesize_run_json(run_dir: Path) -> dict[str, Any]:
     }
     if info.get("experiment") is not None:
         record["experiment_name"] = info["experiment"]
+    # Runs from before the replay group had the paper's uniform replay.
+    record["replay"] = info.get("replay", "uniform")
     return record
 
 
@@ -333,8 +341,11 @@ def read_run_info(run_dir: Path) -> RunInfo:
     if record is None:
         record = synthesize_run_json(run_dir)
     experiment = record.get("experiment_name")
-    if experiment is None and not synthesized:
-        experiment = _from_config_yaml(run_dir).get("experiment")
+    replay = record.get("replay")
+    if not synthesized and (experiment is None or replay is None):
+        from_config = _from_config_yaml(run_dir)
+        experiment = experiment if experiment is not None else from_config.get("experiment")
+        replay = replay if replay is not None else from_config.get("replay")
     return RunInfo(
         path=run_dir,
         env=_normalise_env(str(record["scenario"])),
@@ -344,4 +355,5 @@ def read_run_info(run_dir: Path) -> RunInfo:
         experiment=experiment,
         record=record,
         synthesized=synthesized,
+        replay=str(replay) if replay is not None else "uniform",
     )

@@ -440,6 +440,15 @@ def test_empty_root_fails_clearly(tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
 
 
+def test_a_named_root_that_does_not_exist_is_named(tmp_path: Path) -> None:
+    missing = tmp_path / "nonexistent"
+    proc = run_script("aggregate.py", missing, "--out", tmp_path / "out", "--no-docs")
+    assert proc.returncode == 2
+    assert f"{missing} does not exist" in proc.stderr
+    assert "no evaluations.csv" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_collect_copies_the_right_files(runs_root: Path, tmp_path: Path) -> None:
     src = runs_root / "paper_highway" / "highway" / "agent1-cnn" / "seed0"
     (src / "final_model.zip").write_bytes(b"final")

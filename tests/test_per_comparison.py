@@ -11,7 +11,9 @@ import pandas as pd
 import pytest
 import yaml
 
+from experiments import aggregate, loading
 from experiments import per_comparison as pc
+from experiments.run_dirs import read_run_info
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -123,3 +125,39 @@ def test_cli_writes_figures(roots, tmp_path):
     assert "### highway" in proc.stdout
     for env in pc.ENVS:
         assert (out / f"per_{env}.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_a_per_run_never_counts_as_a_grid_seed(roots, tmp_path):
+    """A PER run collected among the grid runs is skipped by Table II, with a warning."""
+    uni, _per = roots
+    stray = write_run(uni, "highway", 3, CF_P, PI_P, replay="per")
+    assert read_run_info(stray).replay == "per"
+    assert read_run_info(uni / "highway" / "agent2-cnn" / "seed0").replay == "uniform"
+    with pytest.warns(UserWarning, match="not a grid run"):
+        data = loading.load_evaluations([uni])
+    assert 3 not in set(data.loc[data["env"] == "highway", "seed"])
+
+
+def test_run_json_names_the_replay(roots):
+    _uni, per = roots
+    run = per / "highway" / "agent2-cnn" / "seed0"
+    (run / "run.json").write_text(
+        '{"format": 1, "scenario": "highway", "agent": "agent2", "net": "cnn", "seed": 0,'
+        ' "replay": "per"}'
+    )
+    (run / ".hydra" / "config.yaml").unlink()  # run.json alone decides
+    assert read_run_info(run).replay == "per"
+
+
+def test_the_one_aggregate_command_draws_the_per_comparison(roots, tmp_path):
+    uni, per = roots
+    doc = tmp_path / "results.md"
+    doc.write_text("# R\n\n<!-- per:begin -->\nSTALE-BLOCK\n<!-- per:end -->\n")
+    out = tmp_path / "out"
+    with pytest.warns(UserWarning):
+        aggregate.aggregate([uni], out, figures_on=False, docs=doc, per=per)
+    table = pd.read_csv(out / "per" / "per_table.csv")
+    assert set(table["replay"]) == {"uniform", "per"}
+    assert table["final_step"].notna().sum() == 3 + 1 + 3  # uniform hw+ot, per hw+ot
+    text = doc.read_text()
+    assert "STALE-BLOCK" not in text and "| **per** mean | n = 2 |" in text

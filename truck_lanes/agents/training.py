@@ -480,10 +480,13 @@ def _train(
         last_checkpoint=point.model_path.name if point is not None else None,
         truck_lanes_version=truck_lanes.__version__,
         git_commit=sha,
+        # Readers such as experiments/ tell a PER or shielded run from a grid run by these.
+        extra={"replay": cfg.replay.name, "safety": bool(cfg.safety)},
     )
     wall_before = 0.0
     if previous is not None:
-        record.started, record.extra = previous.started, previous.extra
+        record.started = previous.started
+        record.extra = {**previous.extra, **record.extra}
         wall_before = previous.wall_time_s
     record.write(run_dir)
 
