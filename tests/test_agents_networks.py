@@ -99,3 +99,12 @@ def test_extractor_rejects_bad_shapes_and_impl():
         VehicleConvExtractor(OBS_SPACE, impl="fft")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="net="):
         net_policy_kwargs("rnn")
+
+
+@pytest.mark.parametrize(("net", "arch"), [("fcnn", [512, 512]), ("cnn", [64])])
+def test_a_net_config_without_hidden_builds_the_papers_net(net, arch):
+    """``NetConfig(name=...)`` alone must not give the FCNN the CNN's 64-unit head."""
+    from truck_lanes.agents.config import NetConfig
+
+    cfg = NetConfig(name=net)
+    assert net_policy_kwargs(cfg.name, hidden=cfg.hidden)["net_arch"] == arch

@@ -47,8 +47,9 @@ class NetConfig:
 
     name: str = "cnn"
     """"fcnn" (27→512→512→n) or "cnn" (VehicleConvExtractor, then the 64-unit head)."""
-    hidden: list[int] = field(default_factory=lambda: [64])
-    """Hidden layers of the MLP part: [512, 512] for the FCNN, [64] (n_full) for the CNN."""
+    hidden: list[int] | None = None
+    """Hidden layers of the MLP part; None: the paper's for the net, [512, 512] for the FCNN
+    and [64] (n_full) for the CNN (a default of either would build the other net wrongly)."""
     n_filters: list[int] = field(default_factory=lambda: [32, 32])
     """CNN filters (n_conv1, n_conv2); unused by the FCNN."""
     conv_impl: str = "linear"
@@ -59,7 +60,7 @@ class NetConfig:
         _allowed("net.conv_impl", self.conv_impl, ("linear", "conv1d"))
         if len(self.n_filters) != 2:
             raise ValueError(f"net.n_filters={self.n_filters!r} must have 2 entries")
-        for i, h in enumerate([*self.hidden, *self.n_filters]):
+        for i, h in enumerate([*(self.hidden or []), *self.n_filters]):
             _positive(f"net layer size #{i}", h)
 
 
