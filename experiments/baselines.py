@@ -2,7 +2,7 @@
 
 Run (from the repository root)::
 
-    python experiments/baselines.py [--episodes 1000] [--out results/baselines]
+    python experiments/baselines.py [--episodes 1000] [--out results/baselines] [--models-only]
 
 Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
 Agent2-like), the lookahead planner (an oracle), and every shipped final model, each with the
@@ -10,6 +10,10 @@ safety layer off and on. Shipped models are the archived 0.1 runs
 (``results/archive/v0.1/runs/*/*/*/final_model.zip``) and any 0.2 runs in ``results/runs/``;
 each is evaluated with the ``env.sim`` options of its own ``.hydra/config.yaml``, and the layer
 then senses what that model observes. Writes ``<out>.csv`` and ``<out>.md``.
+
+``--models-only`` evaluates the shipped models again and keeps the other drivers' rows of the
+existing ``<out>.csv`` (they do not depend on the models): after new training runs, this
+refreshes the table in minutes instead of rerunning the planner.
 """
 
 from __future__ import annotations
@@ -78,6 +82,7 @@ def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any
         "policy": r.policy,
         "kind": kind,
         **extra,
+        "episodes": n,
         "collision_free_%": 100 * r.collision_free,
         "collisions": int(ep.collided.sum()),
         "off_road": int(ep.off_road.sum()),
@@ -100,21 +105,58 @@ def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any
     return out
 
 
+def kept_driver_rows(csv: Path, episodes: int) -> dict[str, list[dict]]:
+    """The rows of ``csv`` that are not trained models, per scenario (for ``--models-only``).
+
+    Raises:
+        SystemExit: If ``csv`` is missing, lacks a scenario's driver rows, or was made with
+            another number of episodes.
+    """
+    if not csv.is_file():
+        raise SystemExit(f"--models-only: {csv} does not exist; run without it first")
+    old = pd.read_csv(csv)
+    if "episodes" in old and set(old["episodes"].dropna()) != {episodes}:
+        raise SystemExit(
+            f"--models-only: {csv} was made with --episodes {sorted(set(old['episodes']))}, "
+            f"not {episodes}; run without --models-only"
+        )
+    drivers = old[old["kind"] != "trained model"]
+    out: dict[str, list[dict]] = {}
+    for scenario in ("highway", "overtake"):
+        part = drivers[drivers["scenario"] == scenario]
+        if part.empty:
+            raise SystemExit(f"--models-only: {csv} has no {scenario} driver rows")
+        out[scenario] = [
+            {k: v for k, v in r.items() if not (isinstance(v, float) and np.isnan(v))}
+            for r in part.to_dict("records")
+        ]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("results/baselines"))
+    ap.add_argument(
+        "--models-only",
+        action="store_true",
+        help="evaluate the shipped models; keep the other drivers' rows of <out>.csv",
+    )
     args = ap.parse_args()
     t0 = time.perf_counter()
+    kept = kept_driver_rows(args.out.with_suffix(".csv"), args.episodes) if args.models_only else {}
     rows = []
     shipped = models()
     for scenario in ("highway", "overtake"):
-        for policy, kind in scripted(scenario):
-            for safety in (False, True):
-                if safety and isinstance(policy, LookaheadPlanner):
-                    continue  # the oracle needs no layer; it is collision-free by search
-                pol: Policy = SafetyLayer(policy) if safety else policy
-                rows.append(row(pol, scenario, args.episodes, None, kind, safety=safety))
+        if args.models_only:
+            rows.extend(kept[scenario])
+        else:
+            for policy, kind in scripted(scenario):
+                for safety in (False, True):
+                    if safety and isinstance(policy, LookaheadPlanner):
+                        continue  # the oracle needs no layer; it is collision-free by search
+                    pol: Policy = SafetyLayer(policy) if safety else policy
+                    rows.append(row(pol, scenario, args.episodes, None, kind, safety=safety))
         for path, name, cfg in shipped:
             if cfg["env"]["name"] != scenario:
                 continue
@@ -135,6 +177,13 @@ def main() -> None:
 def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
     """The tables of results/baselines.md."""
     cmd = f"python experiments/baselines.py --episodes {args.episodes} --out {args.out}"
+    drivers_s = float(df.loc[df["kind"] != "trained model", "wall_s"].sum())
+    made = (
+        f"Made by `{cmd}` ({drivers_s:.0f} s for the drivers' rows), then the models' rows by "
+        f"`{cmd} --models-only` in {wall:.0f} s"
+        if args.models_only
+        else f"Made by `{cmd}` in {wall:.0f} s"
+    )
     cols = [
         "policy",
         "safety",
@@ -148,7 +197,7 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
     ]
     md = [
         "# Baselines and the safety layer\n",
-        f"Made by `{cmd}` in {wall:.0f} s ({args.episodes} evaluation episodes per row, the "
+        f"{made} ({args.episodes} evaluation episodes per row, the "
         "same seeds for every row). p̃ is p̃_o in the overtaking case. Interventions are per "
         "episode, by kind (docs/safety.md). The planner is an oracle (docs/baselines.md).\n",
     ]
@@ -156,14 +205,18 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
         md.append(f"\n## {scenario}\n")
         md.append(part[cols].to_markdown(index=False, floatfmt=".3f"))
         trained = part[part["kind"] == "trained model"]
-        if len(trained):
-            off, on = trained[~trained["safety"]], trained[trained["safety"]]
+        for version in ("0.1", "0.2"):
+            mine = trained[trained["policy"].str.startswith(f"{version} ")]
+            if mine.empty:
+                continue
+            off, on = mine[~mine["safety"].astype(bool)], mine[mine["safety"].astype(bool)]
             crashes_off = int((off["collisions"] + off["off_road"]).sum())
             crashes_on = int((on["collisions"] + on["off_road"]).sum())
             md.append(
-                f"\nTrained models ({len(off)}): {crashes_off} failed episodes without the "
-                f"layer, {crashes_on} with it; mean p̃ {off['performance_index'].mean():.4f} "
-                f"without, {on['performance_index'].mean():.4f} with.\n"
+                f"\nTrained models of envs {version} ({len(off)}): {crashes_off} failed episodes "
+                f"without the layer, {crashes_on} with it; mean p̃ "
+                f"{off['performance_index'].mean():.4f} without, "
+                f"{on['performance_index'].mean():.4f} with.\n"
             )
         planners = part[part["ms_per_decision"].notna()] if "ms_per_decision" in part else []
         for _, p in getattr(planners, "iterrows", lambda: [])():

@@ -78,3 +78,32 @@ def test_unknown_agent_is_named() -> None:
         LookaheadPlanner("agent3")
     with pytest.raises(ValueError, match="agent='agent3'"):
         ScriptedDriver("agent3")
+
+
+def test_models_only_keeps_the_drivers_rows_and_refuses_what_it_cannot_reuse(tmp_path) -> None:
+    import pandas as pd
+
+    from experiments import baselines as bl
+
+    csv = tmp_path / "baselines.csv"
+    with pytest.raises(SystemExit, match="does not exist; run without it first"):
+        bl.kept_driver_rows(csv, 1000)
+    rows = [
+        {"scenario": s, "policy": p, "kind": k, "episodes": 1000, "ms_per_decision": m}
+        for s in ("highway", "overtake")
+        for p, k, m in (
+            ("reference", "reference", float("nan")),
+            ("planner-agent2", "oracle planner", 9.0),
+            ("0.2 agent2-cnn/seed0", "trained model", float("nan")),
+        )
+    ]
+    pd.DataFrame(rows).to_csv(csv, index=False)
+    kept = bl.kept_driver_rows(csv, 1000)
+    assert [r["policy"] for r in kept["highway"]] == ["reference", "planner-agent2"]
+    assert "ms_per_decision" not in kept["overtake"][0]  # NaN cells are dropped
+    assert kept["overtake"][1]["ms_per_decision"] == 9.0
+    with pytest.raises(SystemExit, match="made with --episodes \\[1000\\], not 50"):
+        bl.kept_driver_rows(csv, 50)
+    pd.DataFrame(rows[3:]).to_csv(csv, index=False)
+    with pytest.raises(SystemExit, match="no highway driver rows"):
+        bl.kept_driver_rows(csv, 1000)
