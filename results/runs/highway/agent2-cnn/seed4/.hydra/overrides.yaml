@@ -1,0 +1,4 @@
+- env=highway
+- agent=agent2
+- net=cnn
+- seed=4

@@ -1,0 +1,4 @@
+- env=overtake
+- agent=agent2
+- net=cnn
+- seed=4
