@@ -259,7 +259,8 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             )
         sim, rows = self.sim, self._rows
         d_max = self.params.scenario.d_max
-        d_before = min(sim.status(0).distance, d_max)
+        # The status after the last step or reset: the sim has not moved since.
+        d_before = min(self._status.distance, d_max)
         lateral, accel, use_idm = self._commands[a]
         terminated_a, truncated_a = decide(sim, rows, lateral, accel, use_idm)
         terminated, truncated = bool(terminated_a[0]), bool(truncated_a[0])
