@@ -11,10 +11,11 @@ The PER runs come from the ``per`` experiment (``conf/experiment/per.yaml``)::
     python experiments/collect_run.py multirun_per results/runs_per
 
 and the uniform runs of the same seeds from the main grid (``results/runs``). Both roots use
-the contract layout ``<env>/agent2-cnn/seed<k>/``; each run's ``.hydra/config.yaml`` says
-which replay it used (no ``replay`` node: uniform, the paper's). A run under a root with the
-other replay, or whose ``env.sim`` overrides differ from the other root's runs of that case
-(another env version), is skipped with a warning. Under ``--out`` the script writes
+the contract layout ``<env>/agent2-cnn/seed<k>/``; each run's ``run.json`` (or, for older
+runs, ``.hydra/config.yaml``) says which replay it used (no ``replay`` node: uniform, the
+paper's). A run under a root with the other replay, or whose ``env.sim`` overrides differ
+from the other root's runs of that case (another env version), is skipped with a warning.
+Under ``--out`` the script writes
 
 - ``per_<env>.png``: collision-free fraction and p̃ against steps, PER and uniform, the mean
   over seeds and a min–max band;
@@ -38,7 +39,6 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import yaml
 
 from experiments.loading import DEFAULT_ROOTS, PER_ROOT, RESULTS
 from experiments.run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
@@ -79,15 +79,6 @@ class Run:
     sim: Mapping[str, Any]
 
 
-def run_config(run_dir: Path) -> dict[str, Any]:
-    """The run's ``.hydra/config.yaml`` as a dict (empty when missing)."""
-    path = run_dir / ".hydra" / "config.yaml"
-    if not path.is_file():
-        return {}
-    data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    return data if isinstance(data, dict) else {}
-
-
 def load_runs(roots: Path | Sequence[Path], replay: str, seeds: Sequence[int] = SEEDS) -> list[Run]:
     """The Agent2-CNN runs of ``seeds`` below ``roots`` that used ``replay``."""
     runs: list[Run] = []
@@ -107,13 +98,12 @@ def load_runs(roots: Path | Sequence[Path], replay: str, seeds: Sequence[int] = 
                 stacklevel=2,
             )
             continue
-        config = run_config(run_dir)
         frame = pd.read_csv(run_dir / EVALUATIONS_CSV)
         if frame.empty or "timesteps" not in frame.columns:
             continue
         frame = frame.drop_duplicates("timesteps", keep="last").sort_values("timesteps")
-        env_node = config.get("env")
-        sim = env_node.get("sim") or {} if isinstance(env_node, Mapping) else {}
+        # run.json's env kwargs (synthesized from .hydra/config.yaml for older runs).
+        sim = info.env_kwargs.get("sim") or {}
         runs.append(Run(info.env, replay, info.seed, run_dir, frame.reset_index(drop=True), sim))
     return runs
 
