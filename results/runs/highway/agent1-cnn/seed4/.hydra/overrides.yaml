@@ -1,0 +1,4 @@
+- env=highway
+- agent=agent1
+- net=cnn
+- seed=4

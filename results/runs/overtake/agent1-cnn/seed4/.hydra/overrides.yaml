@@ -1,0 +1,4 @@
+- env=overtake
+- agent=agent1
+- net=cnn
+- seed=4
