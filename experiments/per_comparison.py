@@ -260,7 +260,11 @@ def plot_case(runs: list[Run], env: str, path: Path) -> Path:
                 steps,
                 wide.mean(axis=1).to_numpy(),
                 color=colors[replay],
-                label=f"{replay} (mean of {len(case)} seeds, band min–max)",
+                label=(
+                    f"{replay} (mean of {len(case)} seeds, band min–max)"
+                    if len(case) > 1
+                    else f"{replay} (1 seed)"
+                ),
             )
             ax.fill_between(
                 steps,

@@ -258,6 +258,33 @@ def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires():
     np.testing.assert_array_equal(f._sample_action(0)[0], f.greedy_actions(f._last_obs))
 
 
+def test_the_uncompiled_engine_reads_each_flat_tensor_it_is_given():
+    # Uncompiled, the engine keeps its per-parameter views of a flat tensor between updates;
+    # they must be the views of the tensor passed in, not of the one seen before.
+    m = trained("cnn")
+    engine = m._hand_written_engine()
+    assert engine is not None and not engine.compiled
+    storage, idx = m.replay_buffer.storage(), m.replay_buffer.sample_indices(32)
+    act = th.zeros((1, 27))
+
+    def update(eng, flat):
+        state = (th.ones_like(flat), [th.zeros(()) for _ in eng.shapes])
+        out = eng(
+            flat, state[0], m._flat_target.flat, storage, idx, None, th.tensor(1e-3), state[1], act
+        )
+        return out[0].item(), flat
+
+    a, b = m._flat.flat.clone(), m._flat.flat.clone() * 1.5
+    b_fresh = b.clone()
+    loss_a, _ = update(engine, a)
+    loss_b, b_after = update(engine, b)  # after the engine has seen a
+    update(engine, a)  # and back to a
+    loss_b_fresh, b_fresh_after = update(copy.deepcopy(engine), b_fresh)  # an empty cache
+    assert loss_a != loss_b
+    assert loss_b == loss_b_fresh
+    assert th.equal(b_after, b_fresh_after)
+
+
 # ----------------------------------------------------------------- weighted replay (PER)
 
 

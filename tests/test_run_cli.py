@@ -217,27 +217,52 @@ def test_resume_after_sigkill_loses_and_duplicates_no_row(tmp_path):
         f"hydra.run.dir={tmp_path}",
         "train.total_timesteps=6000",
     ]
-    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log_path = tmp_path.parent / f"{tmp_path.name}_killed.log"
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(args, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     csv_path = tmp_path / "evaluations.csv"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
+    # Generous: on a loaded machine (training beside the suite) the smoke run is slow, and
+    # only the condition, not the time, decides when the kill lands.
+    deadline = time.monotonic() + 600
+    reached = False
+    while time.monotonic() < deadline and proc.poll() is None:
         if (
             (tmp_path / "replay_buffer.pkl").exists()
             and csv_path.exists()
             and len(steps_of(csv_path)) >= 2
         ):
+            reached = True
             break
         time.sleep(0.05)
+    if not reached:
+        proc.kill()
+        proc.wait()
+        pytest.fail(
+            "the run to be killed never had 2 evaluations and a replay buffer "
+            f"(exit code {proc.returncode}):\n{log_path.read_text()[-3000:]}"
+        )
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     killed_at = steps_of(csv_path)
     assert 2 <= len(killed_at) < 6
+    record_at_kill = (
+        (tmp_path / "checkpoint.json").read_text()
+        if (tmp_path / "checkpoint.json").exists()
+        else None
+    )
     res = run_cli(
-        "experiment=smoke", f"hydra.run.dir={tmp_path}", "train.total_timesteps=6000", "resume=true"
+        "experiment=smoke",
+        f"hydra.run.dir={tmp_path}",
+        "train.total_timesteps=6000",
+        "resume=true",
+        timeout=600,
     )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming from model_" in res.stdout + res.stderr
     assert steps_of(csv_path) == [1000, 2000, 3000, 4000, 5000, 6000]
     with (tmp_path / "replay_buffer.pkl").open("rb") as f:
         buf = pickle.load(f)
-    assert buf.size() + buf.n_dropped == 6000
+    assert buf.size() + buf.n_dropped == 6000, (
+        f"killed with evaluations at {killed_at}, checkpoint.json {record_at_kill}; "
+        f"resumed run:\n{(res.stdout + res.stderr)[-3000:]}"
+    )

@@ -412,6 +412,7 @@ class FusedUpdate:
         self.mm_dtype = mm_dtype
         self.shapes = [tuple(s) for s in shapes]
         self.numel = [int(math.prod(s)) for s in self.shapes]
+        self._view_cache: dict[tuple[int, int], list[th.Tensor]] = {}
         self.gamma, self.alpha, self.eps = float(gamma), float(alpha), float(eps)
         self.max_grad_norm = max_grad_norm
         self.compile_requested = compile
@@ -446,11 +447,30 @@ class FusedUpdate:
             self.mm_dtype,
         )
 
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy (copy.deepcopy of a model) gets no views of the original's tensors.
+        return {**self.__dict__, "_view_cache": {}}
+
     def _views(self, flat: th.Tensor) -> list[th.Tensor]:
+        # Uncompiled, the per-parameter views are made once per flat tensor: rebuilding them
+        # is about 40 tensor ops per update, a cost the compiled update does not have (its
+        # trace takes the fresh views, so the cache is never used inside it).
+        compiling = th.compiler.is_compiling()
+        key = (flat.data_ptr(), flat.numel())
+        if not compiling:
+            cached = self._view_cache.get(key)
+            if cached is not None:
+                return cached
         out, offset = [], 0
         for shape, n in zip(self.shapes, self.numel, strict=True):
             out.append(flat[offset : offset + n].view(shape))
             offset += n
+        if not compiling:
+            # The views keep their storage alive, so no other tensor can reuse this address
+            # while the entry exists; a flat tensor replaced (e.g. after a load) gets new ones.
+            if len(self._view_cache) >= 4:
+                self._view_cache.clear()
+            self._view_cache[key] = out
         return out
 
     def _update(
