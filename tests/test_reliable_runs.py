@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import os
+import pickle
 import shutil
 import signal
 import socket
@@ -27,7 +28,13 @@ import pytest
 import torch
 from stable_baselines3 import DQN
 
-from truck_lanes.agents.checkpoints import RunRefused, read_model_env_spec, snapshot
+from truck_lanes.agents.checkpoints import (
+    ResumePoint,
+    RunRefused,
+    read_model_env_spec,
+    snapshot,
+    write_checkpoint_record,
+)
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.training import train_run
 
@@ -245,6 +252,27 @@ def test_resume_without_a_replay_buffer_continues_with_an_empty_one(tmp_path) ->
     assert any("EMPTY replay buffer" in s and "save_replay_buffer=false" in s for s in lines)
     steps = [int(r.split(",")[0]) for r in (tmp_path / "evaluations.csv").read_text().split()[1:]]
     assert steps == [300, 600, 900]  # continued, not restarted from step 0
+
+
+def test_a_buffer_of_a_later_step_is_refused_and_not_trained_on(tmp_path) -> None:
+    # A kill after the buffer of the step-600 checkpoint was written and before its record:
+    # checkpoint.json still names step 300, the buffer holds the transitions up to 600.
+    train_run(tiny_cfg(600), tmp_path)
+    write_checkpoint_record(
+        tmp_path,
+        ResumePoint(300, tmp_path / "model_300.zip", tmp_path / "replay_buffer.pkl"),
+    )
+    cfg = tiny_cfg(900)
+    cfg.resume = True
+    lines: list[str] = []
+    summary = train_run(cfg, tmp_path, printer=lines.append)
+    text = "\n".join(lines)
+    assert "belongs to step 600, not 300" in text and "EMPTY replay buffer" in text
+    assert summary.resumed_from == 300 and summary.timesteps == 900
+    with (tmp_path / "replay_buffer.pkl").open("rb") as f:
+        buf = pickle.load(f)
+    # Steps 301-900 once each, not also the refused buffer's 1-600.
+    assert buf.size() + buf.n_dropped == 600
 
 
 def test_damaged_checkpoint_is_named_and_the_previous_one_used(tmp_path) -> None:

@@ -3,6 +3,7 @@
 import csv
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -262,7 +263,14 @@ def test_resume_after_sigkill_loses_and_duplicates_no_row(tmp_path):
     assert steps_of(csv_path) == [1000, 2000, 3000, 4000, 5000, 6000]
     with (tmp_path / "replay_buffer.pkl").open("rb") as f:
         buf = pickle.load(f)
-    assert buf.size() + buf.n_dropped == 6000, (
+    # Every env step once: all 6,000, or, where the kill landed between a checkpoint's buffer
+    # and its record (the buffer is then refused), the steps since the one resumed from.
+    out = res.stdout + res.stderr
+    resumed_at = int(
+        re.search(r"resuming from model_\d+\.zip \(step ([\d,]+)", out)[1].replace(",", "")
+    )
+    expected = 6000 - resumed_at if "EMPTY replay buffer" in out else 6000
+    assert buf.size() + buf.n_dropped == expected, (
         f"killed with evaluations at {killed_at}, checkpoint.json {record_at_kill}; "
         f"resumed run:\n{(res.stdout + res.stderr)[-3000:]}"
     )

@@ -453,14 +453,19 @@ def load_checkpoint(
     buffer_loaded = False
     buf = used.replay_buffer_path
     if buf is not None:
+        # The model's own, empty buffer: what training continues with if this one is refused.
+        empty = getattr(model, "replay_buffer", None)
         try:
             model.load_replay_buffer(buf)
-            if int(getattr(model.replay_buffer, "saved_at_timesteps", used.timesteps)) != (
-                used.timesteps
-            ):
-                raise ValueError("it belongs to another step")
+            saved_at = int(getattr(model.replay_buffer, "saved_at_timesteps", used.timesteps))
+            if saved_at != used.timesteps:
+                # A kill between the buffer and checkpoint.json of a later checkpoint: its
+                # transitions run past this model's step, and training on from here would
+                # store those steps a second time.
+                raise ValueError(f"it belongs to step {saved_at:,}, not {used.timesteps:,}")
             buffer_loaded = True
         except Exception as exc:  # a truncated pickle raises EOFError, UnpicklingError, ...
+            model.replay_buffer = empty
             notes.append(f"replay buffer {buf} is damaged ({type(exc).__name__}: {exc})")
     if not buffer_loaded:
         notes.append(
