@@ -278,7 +278,6 @@ def test_the_uncompiled_engine_reads_each_flat_tensor_it_is_given():
     b_fresh = b.clone()
     loss_a, _ = update(engine, a)
     loss_b, b_after = update(engine, b)  # after the engine has seen a
-    update(engine, a)  # and back to a
     loss_b_fresh, b_fresh_after = update(copy.deepcopy(engine), b_fresh)  # an empty cache
     assert loss_a != loss_b
     assert loss_b == loss_b_fresh

@@ -272,5 +272,5 @@ def test_resume_after_sigkill_loses_and_duplicates_no_row(tmp_path):
     expected = 6000 - resumed_at if "EMPTY replay buffer" in out else 6000
     assert buf.size() + buf.n_dropped == expected, (
         f"killed with evaluations at {killed_at}, checkpoint.json {record_at_kill}; "
-        f"resumed run:\n{(res.stdout + res.stderr)[-3000:]}"
+        f"resumed run:\n{out[-3000:]}"
     )

@@ -455,22 +455,23 @@ class FusedUpdate:
         # Uncompiled, the per-parameter views are made once per flat tensor: rebuilding them
         # is about 40 tensor ops per update, a cost the compiled update does not have (its
         # trace takes the fresh views, so the cache is never used inside it).
-        compiling = th.compiler.is_compiling()
+        if th.compiler.is_compiling():
+            return self._make_views(flat)
         key = (flat.data_ptr(), flat.numel())
-        if not compiling:
-            cached = self._view_cache.get(key)
-            if cached is not None:
-                return cached
-        out, offset = [], 0
-        for shape, n in zip(self.shapes, self.numel, strict=True):
-            out.append(flat[offset : offset + n].view(shape))
-            offset += n
-        if not compiling:
+        cached = self._view_cache.get(key)
+        if cached is None:
             # The views keep their storage alive, so no other tensor can reuse this address
             # while the entry exists; a flat tensor replaced (e.g. after a load) gets new ones.
             if len(self._view_cache) >= 4:
                 self._view_cache.clear()
-            self._view_cache[key] = out
+            cached = self._view_cache[key] = self._make_views(flat)
+        return cached
+
+    def _make_views(self, flat: th.Tensor) -> list[th.Tensor]:
+        out, offset = [], 0
+        for shape, n in zip(self.shapes, self.numel, strict=True):
+            out.append(flat[offset : offset + n].view(shape))
+            offset += n
         return out
 
     def _update(
