@@ -2,7 +2,8 @@
 
 Run (from the repository root)::
 
-    python experiments/baselines.py [--episodes 1000] [--out results/baselines] [--models-only]
+    python experiments/baselines.py [--episodes 1000] [--out results/baselines]
+        [--models-only | --new-models | --render]
 
 Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
 Agent2-like), the lookahead planner (an oracle), and every shipped final model, each with the
@@ -13,7 +14,13 @@ then senses what that model observes. Writes ``<out>.csv`` and ``<out>.md``.
 
 ``--models-only`` evaluates the shipped models again and keeps the other drivers' rows of the
 existing ``<out>.csv`` (they do not depend on the models): after new training runs, this
-refreshes the table in minutes instead of rerunning the planner.
+refreshes the table in minutes instead of rerunning the planner. ``--new-models`` also keeps
+the rows of the models that ``<out>.csv`` already has and evaluates only the shipped models
+it lacks (a model's rows depend on nothing but its own files and the episodes). ``--render``
+evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
+
+Besides the tables, ``<out>.md`` gives per envs version and per variant (``agent2-cnn``, the
+seeds pooled) the failed episodes and the mean p̃ without and with the safety layer.
 """
 
 from __future__ import annotations
@@ -137,18 +144,36 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("results/baselines"))
-    ap.add_argument(
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument(
         "--models-only",
         action="store_true",
         help="evaluate the shipped models; keep the other drivers' rows of <out>.csv",
     )
+    mode.add_argument(
+        "--new-models",
+        action="store_true",
+        help="as --models-only, but keep the rows of models <out>.csv already has",
+    )
+    mode.add_argument(
+        "--render", action="store_true", help="evaluate nothing; rewrite <out>.md from <out>.csv"
+    )
     args = ap.parse_args()
+    csv = args.out.with_suffix(".csv")
+    if args.render:
+        if not csv.is_file():
+            raise SystemExit(f"--render: {csv} does not exist; run without it first")
+        args.out.with_suffix(".md").write_text(markdown(pd.read_csv(csv), args))
+        print(f"wrote {args.out.with_suffix('.md')} from {csv}")
+        return
     t0 = time.perf_counter()
-    kept = kept_driver_rows(args.out.with_suffix(".csv"), args.episodes) if args.models_only else {}
+    reuse = args.models_only or args.new_models
+    kept = kept_driver_rows(csv, args.episodes) if reuse else {}
+    evaluated = kept_model_rows(csv) if args.new_models else {}
     rows = []
     shipped = models()
     for scenario in ("highway", "overtake"):
-        if args.models_only:
+        if reuse:
             rows.extend(kept[scenario])
         else:
             for policy, kind in scripted(scenario):
@@ -160,6 +185,9 @@ def main() -> None:
         for path, name, cfg in shipped:
             if cfg["env"]["name"] != scenario:
                 continue
+            if name in evaluated.get(scenario, {}):
+                rows.extend(evaluated[scenario][name])
+                continue
             sim = cfg["env"].get("sim") or None
             model = load_policy(path)
             model.name = name
@@ -169,20 +197,25 @@ def main() -> None:
     wall = time.perf_counter() - t0
     df = pd.DataFrame(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    df.to_csv(args.out.with_suffix(".csv"), index=False)
-    args.out.with_suffix(".md").write_text(markdown(df, args, wall))
+    df.to_csv(csv, index=False)
+    args.out.with_suffix(".md").write_text(markdown(df, args))
     print(f"wrote {args.out.with_suffix('.csv')} and {args.out.with_suffix('.md')} in {wall:.0f} s")
 
 
-def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
-    """The tables of results/baselines.md."""
+def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
+    """The tables of results/baselines.md.
+
+    The times are the rows' own evaluation times (``wall_s``), so that ``--render`` and a run
+    that reuses rows state the same figures.
+    """
     cmd = f"python experiments/baselines.py --episodes {args.episodes} --out {args.out}"
-    drivers_s = float(df.loc[df["kind"] != "trained model", "wall_s"].sum())
+    is_model = df["kind"] == "trained model"
+    drivers_s = float(df.loc[~is_model, "wall_s"].sum())
+    models_s = float(df.loc[is_model, "wall_s"].sum())
     made = (
-        f"Made by `{cmd}` ({drivers_s:.0f} s for the drivers' rows), then the models' rows by "
-        f"`{cmd} --models-only` in {wall:.0f} s"
-        if args.models_only
-        else f"Made by `{cmd}` in {wall:.0f} s"
+        f"Made by `{cmd}`: {drivers_s:.0f} s of evaluation for the drivers' rows, "
+        f"{models_s:.0f} s for the models' (`--models-only` and `--new-models` refresh only "
+        "the models' rows)"
     )
     cols = [
         "policy",
@@ -197,8 +230,8 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
     ]
     md = [
         "# Baselines and the safety layer\n",
-        f"{made} ({args.episodes} evaluation episodes per row, the "
-        "same seeds for every row). p̃ is p̃_o in the overtaking case. Interventions are per "
+        f"{made}. {args.episodes} evaluation episodes per row, the "
+        "same seeds for every row. p̃ is p̃_o in the overtaking case. Interventions are per "
         "episode, by kind (docs/safety.md). The planner is an oracle (docs/baselines.md).\n",
     ]
     for scenario, part in df.groupby("scenario", sort=False):
@@ -218,6 +251,7 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
                 f"{off['performance_index'].mean():.4f} without, "
                 f"{on['performance_index'].mean():.4f} with.\n"
             )
+            md.extend(variant_lines(off, on))
         planners = part[part["ms_per_decision"].notna()] if "ms_per_decision" in part else []
         for _, p in getattr(planners, "iterrows", lambda: [])():
             md.append(
@@ -225,6 +259,41 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace, wall: float) -> str:
                 f"(wall time over decisions, one batch), {p['wall_s']:.0f} s in all.\n"
             )
     return "\n".join(md) + "\n"
+
+
+def variant_lines(off: pd.DataFrame, on: pd.DataFrame) -> list[str]:
+    """Per variant (the seeds pooled): failed episodes and mean p̃ without and with the layer."""
+
+    def variant(policy: pd.Series) -> pd.Series:
+        # "0.2 agent2-cnn/seed3+safety" -> "agent2-cnn"
+        return policy.str.split(" ", n=1).str[1].str.split("/").str[0]
+
+    lines = []
+    for name, o in off.groupby(variant(off["policy"]), sort=True):
+        w = on[variant(on["policy"]) == name]
+        fails_off = int((o["collisions"] + o["off_road"]).sum())
+        fails_on = int((w["collisions"] + w["off_road"]).sum())
+        lines.append(
+            f"- {name} ({len(o)} models): failed episodes {fails_off} → {fails_on}, "
+            f"collision-free {o['collision_free_%'].min():.1f}–{o['collision_free_%'].max():.1f} % "
+            f"→ {w['collision_free_%'].min():.1f}–{w['collision_free_%'].max():.1f} %, "
+            f"mean p̃ {o['performance_index'].mean():.3f} → {w['performance_index'].mean():.3f}"
+        )
+    return [*lines, ""] if lines else []
+
+
+def kept_model_rows(csv: Path) -> dict[str, dict[str, list[dict]]]:
+    """The trained models' rows of ``csv`` (for ``--new-models``): scenario → model → rows.
+
+    A model's name is that of its row without the layer; its ``+safety`` row goes with it.
+    """
+    old = pd.read_csv(csv)
+    out: dict[str, dict[str, list[dict]]] = {}
+    for r in old[old["kind"] == "trained model"].to_dict("records"):
+        name = str(r["policy"]).removesuffix("+safety")
+        clean = {k: v for k, v in r.items() if not (isinstance(v, float) and np.isnan(v))}
+        out.setdefault(str(r["scenario"]), {}).setdefault(name, []).append(clean)
+    return out
 
 
 if __name__ == "__main__":

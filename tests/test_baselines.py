@@ -107,3 +107,48 @@ def test_models_only_keeps_the_drivers_rows_and_refuses_what_it_cannot_reuse(tmp
     pd.DataFrame(rows[3:]).to_csv(csv, index=False)
     with pytest.raises(SystemExit, match="no highway driver rows"):
         bl.kept_driver_rows(csv, 1000)
+
+
+def test_new_models_reuses_the_rows_of_evaluated_models_and_variants_pool_their_seeds(
+    tmp_path,
+) -> None:
+    import pandas as pd
+
+    from experiments import baselines as bl
+
+    def model_row(policy: str, safety: bool, fails: int, p: float) -> dict:
+        return {
+            "scenario": "overtake",
+            "policy": policy + ("+safety" if safety else ""),
+            "kind": "trained model",
+            "safety": safety,
+            "episodes": 1000,
+            "collision_free_%": 100 - fails / 10,
+            "collisions": fails,
+            "off_road": 0,
+            "performance_index": p,
+            "ms_per_decision": float("nan"),
+        }
+
+    rows = [
+        model_row("0.2 agent2-cnn/seed0", False, 10, 1.2),
+        model_row("0.2 agent2-cnn/seed0", True, 0, 1.0),
+        model_row("0.2 agent2-cnn/seed1", False, 30, 1.1),
+        model_row("0.2 agent2-cnn/seed1", True, 2, 0.9),
+        model_row("0.2 agent1-cnn/seed0", False, 1, 1.05),
+        model_row("0.2 agent1-cnn/seed0", True, 1, 1.01),
+    ]
+    csv = tmp_path / "baselines.csv"
+    pd.DataFrame(rows).to_csv(csv, index=False)
+    kept = bl.kept_model_rows(csv)
+    seed1 = kept["overtake"]["0.2 agent2-cnn/seed1"]
+    assert [r["policy"] for r in seed1] == ["0.2 agent2-cnn/seed1", "0.2 agent2-cnn/seed1+safety"]
+    assert "ms_per_decision" not in seed1[0]
+    df = pd.DataFrame(rows)
+    off, on = df[~df["safety"]], df[df["safety"]]
+    lines = bl.variant_lines(off, on)
+    assert lines[0].startswith("- agent1-cnn (1 models): failed episodes 1 → 1")
+    assert lines[1] == (
+        "- agent2-cnn (2 models): failed episodes 40 → 2, collision-free 97.0–99.0 % → "
+        "99.8–100.0 %, mean p̃ 1.150 → 0.950"
+    )
