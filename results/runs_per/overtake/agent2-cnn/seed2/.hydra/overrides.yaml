@@ -1,0 +1,5 @@
+- env=overtake
+- agent=agent2
+- net=cnn
+- replay=per
+- seed=2
