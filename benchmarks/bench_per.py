@@ -9,6 +9,10 @@ slows all of them alike; the ratios of medians taken in the same run are the res
    - ``uniform``: what ``python -m truck_lanes.run`` runs (``compile_update=True``);
    - ``uniform_autograd``: the autograd reference engine (``manual_grad=False``);
    - ``per``: ``replay=per`` with the same flags as ``uniform``.
+   With ``--full``, each model's replay buffer holds ``--replay-size`` transitions (the
+   paper's 500,000) before the timed steps, as in the second half of a 2M-step run; without
+   it, the buffer holds the bench's few thousand, so its trees and storage stay in cache.
+   ``--eps 0.1`` fixes ε at its final value, as in most of a 2M-step run.
 2. **Replay only**, at the paper's 500,000 transitions: one uniform ``sample_tensors(32)``
    against one PER ``sample(32)`` plus ``update_priorities`` of that batch.
 
@@ -16,6 +20,7 @@ Usage::
 
     python benchmarks/bench_per.py                       # ~3 minutes on a free core
     python benchmarks/bench_per.py --steps 3000 --repeats 3 --out results/benchmarks/per.json
+    python benchmarks/bench_per.py --full --out results/benchmarks/per_full.json
 """
 
 from __future__ import annotations
@@ -64,9 +69,15 @@ class Timer(BaseCallback):
         self.rate = (self.model.num_timesteps - self.n0) / (time.perf_counter() - self.t0)
 
 
-def make_model(variant: str, warmup: int) -> DoubleDQN:
+def make_model(
+    variant: str, warmup: int, buffer_size: int | None = None, eps: float | None = None
+) -> DoubleDQN:
     """The model ``python -m truck_lanes.run`` builds (bench_training's composed config)."""
     overrides = [f"train.compile_update={str(variant != 'uniform_autograd').lower()}"]
+    if eps is not None:
+        overrides += [f"train.exploration_initial_eps={eps}", f"train.exploration_final_eps={eps}"]
+    if buffer_size is not None:
+        overrides.append(f"train.buffer_size={buffer_size}")
     if variant == "per":
         overrides.append("replay=per")
     cfg = run_config("cnn", warmup, *overrides)
@@ -74,8 +85,16 @@ def make_model(variant: str, warmup: int) -> DoubleDQN:
     return training.make_model(cfg, wrap_single_env(training.make_env(cfg)), **extra)
 
 
-def train_rate(variant: str, steps: int, warmup: int) -> float:
-    model = make_model(variant, warmup)
+def train_rate(
+    variant: str, steps: int, warmup: int, full: int | None = None, eps: float | None = None
+) -> float:
+    """Train steps/s; ``full``: a replay buffer of that size, filled before learning starts;
+    ``eps``: a fixed ε (None: the paper's schedule, ε ≈ 1 this early)."""
+    model = make_model(variant, warmup, full, eps)
+    if full is not None:
+        buf = model.replay_buffer
+        assert isinstance(buf, PaperReplayBuffer) and buf.buffer_size == full
+        fill(buf, full)
     timer = Timer(warmup + 200)
     model.learn(warmup + 200 + steps, callback=timer)
     return timer.rate
@@ -125,6 +144,10 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=1000, help="learning_starts")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--replay-size", type=int, default=500_000)
+    ap.add_argument(
+        "--full", action="store_true", help="time training on a buffer filled to --replay-size"
+    )
+    ap.add_argument("--eps", type=float, default=None, help="fixed ε (default: the schedule)")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     th.set_num_threads(1)
@@ -149,7 +172,11 @@ def main() -> None:
     rates: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(args.repeats):
         for v in variants:
-            rates[v].append(train_rate(v, args.steps, args.warmup))
+            rates[v].append(
+                train_rate(
+                    v, args.steps, args.warmup, args.replay_size if args.full else None, args.eps
+                )
+            )
             print(f"repeat {r}: {v} {rates[v][-1]:,.0f} train steps/s", flush=True)
     med = {v: statistics.median(x) for v, x in rates.items()}
     record["train_steps_per_s"] = rates
