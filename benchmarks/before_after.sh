@@ -28,9 +28,12 @@ echo "load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
 # Single runs on a shared or virtual machine differ by 10-20 % from one to the next (a 512x512
 # sgemm alone moved by 8 % between two runs here), so the trees alternate ROUNDS times and
 # the summary gives the median ratio and its range over the rounds.
+# The order alternates too (before, after; after, before; ...): a tree always timed first
+# would carry any drift within a round as a difference between the trees.
 ROUNDS=${ROUNDS:-3}
 for round in $(seq 1 "$ROUNDS"); do
-  for side in before after; do
+  if [ $((round % 2)) -eq 1 ]; then order="before after"; else order="after before"; fi
+  for side in $order; do
     if [ "$side" = before ]; then tree=$WT; else tree=$PWD; fi
     if [ -z "${SKIP_ENV:-}" ]; then
       echo "== round $round, $side: bench_env"
