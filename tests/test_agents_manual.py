@@ -236,8 +236,24 @@ def test_policy_mode_switch_is_skipped_only_when_already_there():
     assert m.policy.training and m.q_net.training and m.q_net.q_net.training
 
 
-def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires():
+def test_the_uncompiled_update_leaves_the_greedy_action_to_the_step_that_needs_it():
     f = trained("cnn")
+    rng = np.random.default_rng(1)
+    f.exploration_rate = 0.0
+    for _ in range(3):
+        f._last_obs = rng.uniform(-1, 1, size=(1, 27)).astype(np.float32)
+        f.train(1, 32)
+        assert f._next_greedy is None  # no forward pass that an exploring step would waste
+        np.testing.assert_array_equal(f._sample_action(0)[0], f.greedy_actions(f._last_obs))
+
+
+def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires(monkeypatch):
+    f = trained("cnn")
+    # The compiled engine's path (it computes the action with the update), without the wait
+    # for a compile.
+    monkeypatch.setattr(th, "compile", lambda fn, **kwargs: fn)
+    f.compile_update = True
+    assert f._hand_written_engine().compiled  # type: ignore[union-attr]
     rng = np.random.default_rng(1)
     f.exploration_rate = 0.0
     for _ in range(5):

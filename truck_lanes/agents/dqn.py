@@ -552,10 +552,17 @@ class DoubleDQN(DQN):
         steps = [optimizer.state[p]["step"] for p in flat.params]
         last_obs = self._last_obs
         one_obs = (1, *flat_obs_shape(self.observation_space))
+        # The next step's greedy action comes with the update only where that is cheaper than
+        # a separate forward on demand: compiled. Uncompiled, _sample_action computes it when
+        # an exploiting step needs it.
         act_obs = (
-            th.as_tensor(last_obs, dtype=th.float32, device=self.device)
-            if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
-            else th.zeros(one_obs, device=self.device)
+            (
+                th.as_tensor(last_obs, dtype=th.float32, device=self.device)
+                if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
+                else th.zeros(one_obs, device=self.device)
+            )
+            if engine.compiled
+            else None
         )
         buffer = self.replay_buffer
         uniform_storage = _samples_uniformly(buffer) and self.device.type == "cpu"
@@ -578,7 +585,9 @@ class DoubleDQN(DQN):
                 self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
         # The greedy action for the next step, valid while neither the observation nor the
         # parameters change.
-        self._next_greedy = (last_obs, action.cpu().numpy(), self._param_version())
+        self._next_greedy = (
+            None if action is None else (last_obs, action.cpu().numpy(), self._param_version())
+        )
         return loss
 
     def _excluded_save_params(self) -> list[str]:

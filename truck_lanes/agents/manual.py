@@ -484,8 +484,8 @@ class FusedUpdate:
         weights: th.Tensor | None,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
-        act_obs: th.Tensor,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        act_obs: th.Tensor | None,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         obs_all, act_all, next_obs_all, done_all, rew_all = storage
         obs = obs_all.index_select(0, idx)
         actions = act_all.index_select(0, idx)
@@ -515,7 +515,8 @@ class FusedUpdate:
         for step in steps:
             step.add_(1.0)
         loss = huber_loss(q_taken, target, weights)
-        return loss, td.abs().view(-1), self._greedy(flat, act_obs)
+        action = None if act_obs is None else self._greedy(flat, act_obs)
+        return loss, td.abs().view(-1), action
 
     def _greedy(self, flat: th.Tensor, obs: th.Tensor) -> th.Tensor:
         # Float32 even with a bfloat16 mm_dtype: the action is the master weights' (what
@@ -534,8 +535,8 @@ class FusedUpdate:
         weights: th.Tensor | None,
         lr: th.Tensor,
         steps: Sequence[th.Tensor],
-        act_obs: th.Tensor,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        act_obs: th.Tensor | None,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """Do one update in place on ``flat``, ``square_avg`` and RMSprop's ``steps``.
 
         Args:
@@ -550,14 +551,15 @@ class FusedUpdate:
                 None (uniform replay).
             lr: 0-d learning rate.
             steps: RMSprop's per-parameter step counters.
-            act_obs: (n, obs_dim) observations to act on after the update.
+            act_obs: (n, obs_dim) observations to act on after the update, or None.
 
         Returns:
             The mini-batch's (weighted) mean Huber loss, before the update; the per-sample
             |δ| = |y − Q(s, a)| (B,), before the update, for a priority update; and the
-            greedy actions (n,) for ``act_obs`` of the updated net: the next env step's
-            action, computed here because one compiled call costs less than a separate
-            forward pass.
+            greedy actions (n,) for ``act_obs`` of the updated net (None without
+            ``act_obs``): the next env step's action. Compiled, one call costs less than a
+            separate forward pass; uncompiled it does not, and the caller passes None so that
+            an exploring step (ε ≈ 1 early in a run) computes no greedy action at all.
         """
         args = (flat, square_avg, target_flat, storage, idx, weights, lr, steps, act_obs)
         if self._fn is not None:
