@@ -133,10 +133,7 @@ def kept_driver_rows(csv: Path, episodes: int) -> dict[str, list[dict]]:
         part = drivers[drivers["scenario"] == scenario]
         if part.empty:
             raise SystemExit(f"--models-only: {csv} has no {scenario} driver rows")
-        out[scenario] = [
-            {k: v for k, v in r.items() if not (isinstance(v, float) and np.isnan(v))}
-            for r in part.to_dict("records")
-        ]
+        out[scenario] = [present(r) for r in part.to_dict("records")]
     return out
 
 
@@ -243,11 +240,9 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
             if mine.empty:
                 continue
             off, on = mine[~mine["safety"].astype(bool)], mine[mine["safety"].astype(bool)]
-            crashes_off = int((off["collisions"] + off["off_road"]).sum())
-            crashes_on = int((on["collisions"] + on["off_road"]).sum())
             md.append(
-                f"\nTrained models of envs {version} ({len(off)}): {crashes_off} failed episodes "
-                f"without the layer, {crashes_on} with it; mean p̃ "
+                f"\nTrained models of envs {version} ({len(off)}): {failed(off)} failed episodes "
+                f"without the layer, {failed(on)} with it; mean p̃ "
                 f"{off['performance_index'].mean():.4f} without, "
                 f"{on['performance_index'].mean():.4f} with.\n"
             )
@@ -261,6 +256,16 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
     return "\n".join(md) + "\n"
 
 
+def failed(rows: pd.DataFrame) -> int:
+    """Failed episodes (collisions and off-road ends) summed over the rows."""
+    return int((rows["collisions"] + rows["off_road"]).sum())
+
+
+def present(row: dict[str, Any]) -> dict[str, Any]:
+    """A CSV row without its empty (NaN) cells, as :func:`row` would have made it."""
+    return {k: v for k, v in row.items() if not (isinstance(v, float) and np.isnan(v))}
+
+
 def variant_lines(off: pd.DataFrame, on: pd.DataFrame) -> list[str]:
     """Per variant (the seeds pooled): failed episodes and mean p̃ without and with the layer."""
 
@@ -271,10 +276,8 @@ def variant_lines(off: pd.DataFrame, on: pd.DataFrame) -> list[str]:
     lines = []
     for name, o in off.groupby(variant(off["policy"]), sort=True):
         w = on[variant(on["policy"]) == name]
-        fails_off = int((o["collisions"] + o["off_road"]).sum())
-        fails_on = int((w["collisions"] + w["off_road"]).sum())
         lines.append(
-            f"- {name} ({len(o)} models): failed episodes {fails_off} → {fails_on}, "
+            f"- {name} ({len(o)} models): failed episodes {failed(o)} → {failed(w)}, "
             f"collision-free {o['collision_free_%'].min():.1f}–{o['collision_free_%'].max():.1f} % "
             f"→ {w['collision_free_%'].min():.1f}–{w['collision_free_%'].max():.1f} %, "
             f"mean p̃ {o['performance_index'].mean():.3f} → {w['performance_index'].mean():.3f}"
@@ -291,8 +294,7 @@ def kept_model_rows(csv: Path) -> dict[str, dict[str, list[dict]]]:
     out: dict[str, dict[str, list[dict]]] = {}
     for r in old[old["kind"] == "trained model"].to_dict("records"):
         name = str(r["policy"]).removesuffix("+safety")
-        clean = {k: v for k, v in r.items() if not (isinstance(v, float) and np.isnan(v))}
-        out.setdefault(str(r["scenario"]), {}).setdefault(name, []).append(clean)
+        out.setdefault(str(r["scenario"]), {}).setdefault(name, []).append(present(r))
     return out
 
 
