@@ -20,6 +20,7 @@ import argparse
 import cProfile
 import importlib.util
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -70,7 +71,10 @@ def main() -> None:
     th.set_num_threads(1)
     th.set_flush_denormal(True)
     bench = load_bench(tree)
-    record: dict[str, Any] = {"tree": str(tree), "net": args.net}
+    commit = subprocess.run(
+        ["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    record: dict[str, Any] = {"tree": str(tree), "commit": commit, "net": args.net}
 
     if args.eval:
         _, model = bench.run("double_dqn", args.net, "linear", 10, 1000)
