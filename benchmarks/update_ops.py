@@ -13,11 +13,10 @@ uncompiled), past its warm-up; the count is over 100 updates.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 from pathlib import Path
 
 import torch as th
+from cpu_time import load_bench  # the sibling script: one way to import another tree
 from torch.profiler import ProfilerActivity, profile
 
 
@@ -29,11 +28,7 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="print the 25 most frequent ops")
     args = ap.parse_args()
     tree = args.tree.resolve()
-    sys.path.insert(0, str(tree))  # that tree's truck_lanes, not the installed one
-    spec = importlib.util.spec_from_file_location("bench", tree / "benchmarks/bench_training.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench(tree)  # that tree's truck_lanes, not the installed one
     th.set_num_threads(1)
     _, model = bench.run("double_dqn", args.net, "linear", 300, 1000)
     model.train(gradient_steps=50, batch_size=32)  # warm
