@@ -50,6 +50,8 @@ REPLAYS = ("uniform", "per")
 LAST_K = 5
 """Evaluations averaged for the "last five" columns."""
 PI_TARGET = 1.0
+LATE_FROM = 1_000_000
+"""[steps] The late-training window of the table: the evaluations from this step on."""
 """p̃ threshold of the "first step to p̃ ≥ 1.0" column."""
 PENDING = "pending"
 
@@ -64,6 +66,8 @@ COLUMNS = (
     "final_pi",
     "last5_collision_free",
     "last5_pi",
+    "n_late_at_100",
+    "late_worst_collision_free",
 )
 
 
@@ -136,6 +140,7 @@ def run_row(run: Run) -> dict[str, Any]:
     """The table row of one run."""
     f = run.evaluations
     last = f.tail(LAST_K)
+    late = f.loc[f["timesteps"] >= LATE_FROM, "collision_free"]
     return {
         "env": run.env,
         "replay": run.replay,
@@ -147,6 +152,8 @@ def run_row(run: Run) -> dict[str, Any]:
         "final_pi": float(f["performance_index"].iloc[-1]),
         "last5_collision_free": float(last["collision_free"].mean()),
         "last5_pi": float(last["performance_index"].mean()),
+        "n_late_at_100": int((late >= 1.0 - 1e-12).sum()) if len(late) else math.nan,
+        "late_worst_collision_free": float(late.min()) if len(late) else math.nan,
     }
 
 
@@ -167,6 +174,8 @@ def _fmt(column: str, value: Any) -> str:
         return "never" if column.startswith("first_step") else "–"
     if column.startswith("first_step") or column == "final_step":
         return f"{value / 1000:,.0f}k"
+    if column.startswith("n_"):
+        return f"{value:.0f}"
     if "collision_free" in column:
         return f"{100 * value:.1f} %"
     return f"{value:.3f}"
@@ -177,6 +186,8 @@ def _fmt_mean_sd(column: str, mean: float, sd: float) -> str:
         return _fmt(column, mean)
     if column.startswith("first_step"):
         return f"{mean / 1000:,.0f}k ± {sd / 1000:,.0f}k"
+    if column.startswith("n_"):
+        return f"{mean:.1f} ± {sd:.1f}"
     if "collision_free" in column:
         return f"{100 * mean:.1f} ± {100 * sd:.1f} %"
     return f"{mean:.3f} ± {sd:.3f}"
@@ -191,6 +202,8 @@ _HEADERS = {
     "final_pi": "final p̃",
     "last5_collision_free": "last-5 coll.-free",
     "last5_pi": "last-5 p̃",
+    "n_late_at_100": f"evals at 100 % from {LATE_FROM / 1e6:.0f}M",
+    "late_worst_collision_free": f"worst coll.-free from {LATE_FROM / 1e6:.0f}M",
 }
 
 

@@ -161,3 +161,15 @@ def test_the_one_aggregate_command_draws_the_per_comparison(roots, tmp_path):
     assert table["final_step"].notna().sum() == 3 + 1 + 3  # uniform hw+ot, per hw+ot
     text = doc.read_text()
     assert "STALE-BLOCK" not in text and "| **per** mean | n = 2 |" in text
+
+
+def test_late_training_columns_count_and_bound_the_evaluations_from_1m():
+    steps = [900_000, 1_000_000, 1_050_000, 1_100_000]
+    frame = pd.DataFrame(
+        {"timesteps": steps, "collision_free": [0.5, 1.0, 0.97, 1.0], "performance_index": 1.0}
+    )
+    row = pc.run_row(pc.Run("overtake", "per", 0, Path("."), frame, {}))
+    assert row["n_late_at_100"] == 2  # the 0.5 at 900k is before the window
+    assert row["late_worst_collision_free"] == pytest.approx(0.97)
+    early = pc.run_row(pc.Run("overtake", "per", 0, Path("."), frame.iloc[:1], {}))
+    assert math.isnan(early["n_late_at_100"]) and math.isnan(early["late_worst_collision_free"])
