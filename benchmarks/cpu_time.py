@@ -8,7 +8,9 @@ shows). It runs ``benchmarks/bench_training.py`` of the given tree with its cloc
 
     python benchmarks/cpu_time.py --tree ../before --kind double_dqn_compiled --net fcnn --reps 3
     python benchmarks/cpu_time.py --eval --net cnn --reps 3       # 1,000-episode evaluations
+    python benchmarks/cpu_time.py --sim --reps 3                  # bench_env.py's figures
     python benchmarks/cpu_time.py --kind double_dqn_compiled --profile after.prof
+    python benchmarks/cpu_time.py --summarize ab.jsonl            # medians of a cpu_time_ab run
 
 Each line of output is one JSON record. ``--profile`` also writes a cProfile (CPU-time clock)
 of one more repeat. Run it for two trees in turn, alternating, as ``before_after.sh`` does.
@@ -20,6 +22,7 @@ import argparse
 import cProfile
 import importlib.util
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -27,10 +30,10 @@ from pathlib import Path
 from typing import Any
 
 
-def load_bench(tree: Path) -> Any:
-    """That tree's ``bench_training`` module, importing that tree's ``truck_lanes``."""
+def load_bench(tree: Path, script: str = "bench_training") -> Any:
+    """That tree's ``benchmarks/<script>.py`` module, importing that tree's ``truck_lanes``."""
     sys.path.insert(0, str(tree))
-    spec = importlib.util.spec_from_file_location("bench", tree / "benchmarks/bench_training.py")
+    spec = importlib.util.spec_from_file_location("bench", tree / f"benchmarks/{script}.py")
     assert spec is not None and spec.loader is not None
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
@@ -54,6 +57,59 @@ def profile_timed_steps(bench: Any, prof: cProfile.Profile) -> None:
     bench.Timer = ProfilingTimer
 
 
+def sim_cpu_times(tree: Path, args: argparse.Namespace) -> dict[str, list[float]]:
+    """That tree's ``bench_env`` figures in CPU time, ``args.reps`` repeats of each.
+
+    The first, compiling call of each kernel is made before any timing.
+    """
+    bench = load_bench(tree, "bench_env")
+    cases = [(s, a) for s in ("highway", "overtake") for a in ("agent1", "agent2")]
+    envs = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
+    t0 = time.thread_time()
+    for s, a in cases:
+        bench.env_steps_per_second(envs[s], a, 100)
+        bench.eval_wall_time(s, "reference", 10)
+    # With an empty NUMBA_CACHE_DIR, this is the cold compile of the simulator's kernels.
+    out: dict[str, list[float]] = {
+        "first calls (compile or cache load), cpu s": [time.thread_time() - t0]
+    }
+    for _ in range(args.reps):
+        for s, a in cases:
+            r = bench.env_steps_per_second(envs[s], a, args.sim_steps)
+            out.setdefault(f"{s} {a} env steps/cpu s", []).append(float(r["steps_per_s"]))
+        for s in ("highway", "overtake"):
+            for policy in ("reference", "stay"):
+                e = bench.eval_wall_time(s, policy, 1000)
+                key = f"evaluate {policy} {s} x1000, cpu s, v̄_ref cached"
+                out.setdefault(key, []).append(float(e["seconds_reference_cached"]))
+    return out
+
+
+def summarize(path: Path, after_tree: Path) -> str:
+    """The medians of a ``cpu_time_ab.sh`` output, before against after, as a markdown table.
+
+    Rows measured in ``after_tree`` are "after"; those of the one other tree are "before".
+    """
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.startswith("{")]
+    trees = {r["tree"] for r in rows}
+    if str(after_tree) not in trees or len(trees) != 2:
+        raise SystemExit(f"{path}: expected rows of {after_tree} and one other tree, got {trees}")
+    after = [r for r in rows if r["tree"] == str(after_tree)]
+    before = [r for r in rows if r["tree"] != str(after_tree)]
+    keys = [k for k, v in rows[0].items() if isinstance(v, list)]
+    out = [
+        f"{path.name}: before {before[0]['commit']}, after {after[0]['commit']} "
+        f"({len(before)} and {len(after)} processes)",
+        "| figure (CPU time) | before (median) | after (median) | after/before |",
+        "|---|---|---|---|",
+    ]
+    for k in keys:
+        b = statistics.median(x for r in before for x in r[k])
+        a = statistics.median(x for r in after for x in r[k])
+        out.append(f"| {k} | {b:,.3f} | {a:,.3f} | {a / b:.3f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tree", type=Path, default=Path(__file__).resolve().parent.parent)
@@ -62,18 +118,37 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000, help="timed env steps per repeat")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--eval", action="store_true", help="time evaluations instead of training")
+    ap.add_argument(
+        "--sim",
+        action="store_true",
+        help="time bench_env.py's env steps and reference-policy evaluations instead",
+    )
+    ap.add_argument("--sim-steps", type=int, default=50_000, help="random env steps per env")
     ap.add_argument("--profile", type=Path, default=None, help="cProfile one more repeat")
+    ap.add_argument(
+        "--summarize", type=Path, default=None, help="print the medians of a cpu_time_ab output"
+    )
     args = ap.parse_args()
+    if args.summarize is not None:
+        print(summarize(args.summarize, args.tree.resolve()))
+        return
+    if args.sim and (args.eval or args.profile is not None):
+        ap.error("--sim takes neither --eval nor --profile")
     tree = args.tree.resolve()
     time.perf_counter = time.thread_time  # the bench's clock, for this process
     import torch as th
 
     th.set_num_threads(1)
     th.set_flush_denormal(True)
-    bench = load_bench(tree)
     commit = subprocess.run(
         ["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    if subprocess.run(["git", "-C", str(tree), "diff", "--quiet", "HEAD"]).returncode:
+        commit += "+changes"  # the working tree differs from the commit
+    if args.sim:
+        print(json.dumps({"tree": str(tree), "commit": commit, **sim_cpu_times(tree, args)}))
+        return
+    bench = load_bench(tree)
     record: dict[str, Any] = {"tree": str(tree), "commit": commit, "net": args.net}
 
     if args.eval:

@@ -2,6 +2,10 @@
 
 The cars' leaders (:func:`car_leader`), the ego's leaders (:func:`ego_idm`) and MOBIL's
 neighbours (:func:`neighbour_in_lane`), on the state arrays of :mod:`truck_lanes.sim.layout`.
+
+Every kernel here is inlined into its callers (numba's ``inline="always"``): they run for each
+car in each integration step, and as calls they made a 1,000-episode evaluation 8–22 % slower.
+Inlining costs about 4 s more of cold compile (docs/simulator.md, "Speed").
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from truck_lanes.sim.layout import (
 )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def car_idm(v: float, v0: float, gap: float, dv: float, has_leader: bool, p: np.ndarray) -> float:
     """IDM acceleration with the packed parameters [m/s²]."""
     return idm_acceleration(
@@ -38,7 +42,7 @@ def car_idm(v: float, v0: float, gap: float, dv: float, has_leader: bool, p: np.
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def neighbour_in_lane(
     veh: np.ndarray, b: int, lane: int, x_ref: float, ahead: bool, skip: int
 ) -> int:
@@ -58,7 +62,7 @@ def neighbour_in_lane(
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ego_idm_towards(
     veh: np.ndarray, b: int, leader: int, ego_front: float, v0: float, p: np.ndarray
 ) -> float:
@@ -70,7 +74,7 @@ def ego_idm_towards(
     return car_idm(v, v0, gap, v - veh[b, leader, V_V], True, p)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def car_leader(
     veh: np.ndarray,
     b: int,
@@ -107,7 +111,7 @@ def car_leader(
     return found, gap, v_l
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ego_idm(
     veh: np.ndarray,
     ego: np.ndarray,
