@@ -510,8 +510,15 @@ class FusedUpdate:
         grad = th.cat([g.reshape(-1) for g in q_backward(self.spec, params, cache, dq, mm)])
         if self.max_grad_norm is not None:  # SB3's clip_grad_norm_ rule
             grad = grad * (self.max_grad_norm / (grad.norm() + 1e-6)).clamp(max=1.0)
-        square_avg.mul_(self.alpha).add_(grad * grad * (1.0 - self.alpha))
-        flat.sub_(lr * grad / (square_avg.sqrt() + self.eps))
+        if th.compiler.is_compiling():
+            # Compiled, these become one fused pass over the parameters.
+            square_avg.mul_(self.alpha).add_(grad * grad * (1.0 - self.alpha))
+            flat.sub_(lr * grad / (square_avg.sqrt() + self.eps))
+        else:
+            # Uncompiled, each op is its own pass over all parameters and its own temporary;
+            # torch's fused forms (as in torch.optim.RMSprop) make five passes instead of nine.
+            square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1.0 - self.alpha)
+            flat.addcdiv_(grad, square_avg.sqrt().add_(self.eps), value=-float(lr))
         for step in steps:
             step.add_(1.0)
         loss = huber_loss(q_taken, target, weights)
