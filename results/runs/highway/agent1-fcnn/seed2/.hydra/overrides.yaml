@@ -1,0 +1,4 @@
+- env=highway
+- agent=agent1
+- net=fcnn
+- seed=2
