@@ -1,6 +1,7 @@
 """Wall and CPU time of 20,000 random env steps in one fresh process, after 3,000 warm-up steps.
 
-A minimal check without ``bench_env.py``'s machinery, to compare trees directly::
+``bench_env.py``'s env-step timing, with the process CPU time beside it, in a process of its
+own, to compare trees directly::
 
     cd <tree> && PYTHONPATH=<tree> python /path/to/benchmarks/env_step_cpu.py [env_id] [agent]
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 import sys
 import time
 
-import gymnasium as gym
+from bench_env import env_steps_per_second  # the sibling script
 
 import truck_lanes
 
@@ -18,20 +19,10 @@ import truck_lanes
 def main() -> None:
     env_id = sys.argv[1] if len(sys.argv) > 1 else "TruckHighway-v0"
     agent = sys.argv[2] if len(sys.argv) > 2 else "agent2"
-    env = gym.make(env_id, agent=agent)
-    env.action_space.seed(0)
-    env.reset(seed=0)
-
-    def steps(n: int) -> None:
-        for _ in range(n):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                env.reset()
-
-    steps(3000)
-    t, c = time.perf_counter(), time.process_time()
-    steps(20000)
-    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    env_steps_per_second(env_id, agent, 3000)  # warm-up: numba cache load, first calls
+    c = time.process_time()
+    wall = env_steps_per_second(env_id, agent, 20000)["seconds"]
+    cpu = time.process_time() - c
     print(f"{truck_lanes.__file__}: {env_id} {agent}: wall {wall:.2f} s, process CPU {cpu:.2f} s")
 
 

@@ -50,9 +50,9 @@ REPLAYS = ("uniform", "per")
 LAST_K = 5
 """Evaluations averaged for the "last five" columns."""
 PI_TARGET = 1.0
+"""p̃ threshold of the "first step to p̃ ≥ 1.0" column."""
 LATE_FROM = 1_000_000
 """[steps] The late-training window of the table: the evaluations from this step on."""
-"""p̃ threshold of the "first step to p̃ ≥ 1.0" column."""
 PENDING = "pending"
 
 COLUMNS = (
