@@ -25,6 +25,14 @@ git worktree add --detach "$WT" "$REF" > /dev/null
 trap 'git worktree remove --force "$WT"' EXIT
 echo "before: $REF ($(git -C "$WT" log -1 --format=%h)), after: $(git rev-parse --short HEAD)$(git diff --quiet || echo +changes)"
 echo "load average at start: $(cut -d' ' -f1-3 /proc/loadavg)"
+# Each side must time its own package, not an installed (e.g. editable) copy of another tree.
+for tree in "$WT" "$PWD"; do
+  where=$(cd "$tree" && PYTHONPATH="$tree" "$PY" -c 'import truck_lanes; print(truck_lanes.__file__)')
+  case "$where" in
+    "$tree"/*) echo "$tree imports $where" ;;
+    *) echo "error: with PYTHONPATH=$tree, truck_lanes comes from $where" >&2; exit 1 ;;
+  esac
+done
 # Single runs on a shared or virtual machine differ by 10-20 % from one to the next (a 512x512
 # sgemm alone moved by 8 % between two runs here), so the trees alternate ROUNDS times and
 # the summary gives the median ratio and its range over the rounds.

@@ -31,13 +31,32 @@ from typing import Any
 
 
 def load_bench(tree: Path, script: str = "bench_training") -> Any:
-    """That tree's ``benchmarks/<script>.py`` module, importing that tree's ``truck_lanes``."""
+    """That tree's ``benchmarks/<script>.py`` module, importing that tree's ``truck_lanes``.
+
+    The tree goes first on ``sys.path``. That wins over an editable install of another
+    checkout, whose finder setuptools appends to ``sys.meta_path`` after the path finder; but
+    not over a ``truck_lanes`` this process has already imported. So the module actually
+    imported is checked, and a mismatch stops the run rather than timing the wrong tree.
+
+    Raises:
+        SystemExit: ``truck_lanes`` was imported from outside ``tree``.
+    """
     sys.path.insert(0, str(tree))
     spec = importlib.util.spec_from_file_location("bench", tree / f"benchmarks/{script}.py")
     assert spec is not None and spec.loader is not None
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    where = imported_package(tree)
+    if not where.is_relative_to(tree.resolve()):
+        raise SystemExit(f"--tree {tree}: truck_lanes was imported from {where}, not that tree")
     return bench
+
+
+def imported_package(tree: Path) -> Path:
+    """The directory of the ``truck_lanes`` this process uses (importing it if need be)."""
+    import truck_lanes
+
+    return Path(truck_lanes.__file__ or tree).resolve().parent
 
 
 def profile_timed_steps(bench: Any, prof: cProfile.Profile) -> None:
@@ -146,10 +165,17 @@ def main() -> None:
     if subprocess.run(["git", "-C", str(tree), "diff", "--quiet", "HEAD"]).returncode:
         commit += "+changes"  # the working tree differs from the commit
     if args.sim:
-        print(json.dumps({"tree": str(tree), "commit": commit, **sim_cpu_times(tree, args)}))
+        times = sim_cpu_times(tree, args)
+        where = str(imported_package(tree))
+        print(json.dumps({"tree": str(tree), "commit": commit, "truck_lanes": where, **times}))
         return
     bench = load_bench(tree)
-    record: dict[str, Any] = {"tree": str(tree), "commit": commit, "net": args.net}
+    record: dict[str, Any] = {
+        "tree": str(tree),
+        "commit": commit,
+        "truck_lanes": str(imported_package(tree)),
+        "net": args.net,
+    }
 
     if args.eval:
         _, model = bench.run("double_dqn", args.net, "linear", 10, 1000)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -43,3 +45,43 @@ def test_summary_names_the_trees_when_the_checkout_is_not_among_them(tmp_path):
     path = _write(tmp_path / "ab.jsonl", rows)
     with pytest.raises(SystemExit, match=r"expected rows of .*/elsewhere and one other tree"):
         _cpu_time().summarize(path, tmp_path / "elsewhere")
+
+
+def _fake_tree(root: Path) -> Path:
+    """A tree with a stand-in ``truck_lanes`` and a bench that records which one it imported."""
+    (root / "truck_lanes").mkdir(parents=True)
+    (root / "truck_lanes/__init__.py").write_text("")
+    (root / "benchmarks").mkdir()
+    (root / "benchmarks/bench_env.py").write_text(
+        "import truck_lanes\nWHERE = truck_lanes.__file__\n"
+    )
+    return root
+
+
+def test_a_bench_of_another_tree_imports_that_trees_package_over_the_installed_one(tmp_path):
+    # A fresh interpreter, where the installed (possibly editable) truck_lanes is importable
+    # but not yet imported: the other tree's copy must be the one the bench sees.
+    tree = _fake_tree(tmp_path / "before")
+    script = str(ROOT / "benchmarks/cpu_time.py")
+    code = (
+        "import importlib.util; from pathlib import Path\n"
+        f"spec = importlib.util.spec_from_file_location('c', {script!r})\n"
+        "mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)\n"
+        f"print(mod.load_bench(Path({str(tree)!r}), 'bench_env').WHERE)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(tree / "truck_lanes/__init__.py")
+
+
+def test_a_bench_refuses_to_time_a_package_already_imported_from_elsewhere(tmp_path):
+    import truck_lanes  # this checkout's, imported before the other tree is put on the path
+
+    assert not Path(truck_lanes.__file__).resolve().is_relative_to(tmp_path.resolve())
+    tree = _fake_tree(tmp_path / "before")
+    saved = list(sys.path)
+    try:
+        with pytest.raises(SystemExit, match=r"--tree .*before: truck_lanes was imported from"):
+            _cpu_time().load_bench(tree, "bench_env")
+    finally:
+        sys.path[:] = saved
