@@ -104,6 +104,16 @@ def sim_cpu_times(tree: Path, args: argparse.Namespace) -> dict[str, list[float]
     return out
 
 
+# Fields that say where a record was measured, not what was measured.
+_IDENTITY = ("tree", "commit", "truck_lanes", "profile")
+
+
+def _values(rows: list[dict[str, Any]], settings: dict[str, Any], key: str) -> list[float]:
+    """Every repeat of figure ``key`` in the records measured with ``settings``."""
+    same = [r for r in rows if all(r.get(n) == v for n, v in settings.items())]
+    return [float(x) for r in same for x in r.get(key, [])]
+
+
 def summarize(path: Path, after_tree: Path) -> str:
     """The medians of a ``cpu_time_ab.sh`` output, before against after, as a markdown table.
 
@@ -115,17 +125,29 @@ def summarize(path: Path, after_tree: Path) -> str:
         raise SystemExit(f"{path}: expected rows of {after_tree} and one other tree, got {trees}")
     after = [r for r in rows if r["tree"] == str(after_tree)]
     before = [r for r in rows if r["tree"] != str(after_tree)]
-    keys = [k for k, v in rows[0].items() if isinstance(v, list)]
+    # A figure is a list-valued field of the records with the same settings (net, kind, ...):
+    # one file may hold several, e.g. evaluations and training steps of two nets.
+    figures: dict[str, tuple[dict[str, Any], str]] = {}
+    for r in rows:
+        settings = {k: v for k, v in r.items() if not isinstance(v, list) and k not in _IDENTITY}
+        for k, v in r.items():
+            if isinstance(v, list):
+                label = k + "".join(f", {name} {value}" for name, value in settings.items())
+                figures.setdefault(label, (settings, k))
     out = [
-        f"{path.name}: before {before[0]['commit']}, after {after[0]['commit']} "
+        # Records written before the commit was recorded name only their tree.
+        f"{path.name}: before {before[0].get('commit', before[0]['tree'])}, "
+        f"after {after[0].get('commit', after[0]['tree'])} "
         f"({len(before)} and {len(after)} processes)",
         "| figure (CPU time) | before (median) | after (median) | after/before |",
         "|---|---|---|---|",
     ]
-    for k in keys:
-        b = statistics.median(x for r in before for x in r[k])
-        a = statistics.median(x for r in after for x in r[k])
-        out.append(f"| {k} | {b:,.3f} | {a:,.3f} | {a / b:.3f} |")
+    for label, (settings, k) in figures.items():
+        bs, as_ = _values(before, settings, k), _values(after, settings, k)
+        b = f"{statistics.median(bs):,.3f}" if bs else "–"
+        a = f"{statistics.median(as_):,.3f}" if as_ else "–"
+        ratio = f"{statistics.median(as_) / statistics.median(bs):.3f}" if bs and as_ else "–"
+        out.append(f"| {label} | {b} | {a} | {ratio} |")
     return "\n".join(out)
 
 

@@ -47,6 +47,28 @@ def test_summary_names_the_trees_when_the_checkout_is_not_among_them(tmp_path):
         _cpu_time().summarize(path, tmp_path / "elsewhere")
 
 
+def test_summary_names_a_tree_by_its_path_when_its_records_carry_no_commit(tmp_path):
+    after, before = tmp_path / "after", tmp_path / "before"
+    rows = [{"tree": str(before), "x": [2.0]}, {"tree": str(after), "x": [1.0]}]
+    table = _cpu_time().summarize(_write(tmp_path / "ab.jsonl", rows), after)
+    assert f"before {before}, after {after} (1 and 1 processes)" in table
+    assert "| x | 2.000 | 1.000 | 0.500 |" in table
+
+
+def test_summary_keeps_figures_of_different_settings_apart(tmp_path):
+    after, before = tmp_path / "after", tmp_path / "before"
+    rows = [
+        {"tree": str(before), "net": "cnn", "sps": [100.0]},
+        {"tree": str(before), "net": "fcnn", "sps": [10.0]},
+        {"tree": str(after), "net": "fcnn", "sps": [20.0]},
+        {"tree": str(after), "net": "cnn", "sps": [50.0], "eval_s": [1.0]},
+    ]
+    table = _cpu_time().summarize(_write(tmp_path / "ab.jsonl", rows), after)
+    assert "| sps, net cnn | 100.000 | 50.000 | 0.500 |" in table
+    assert "| sps, net fcnn | 10.000 | 20.000 | 2.000 |" in table
+    assert "| eval_s, net cnn | – | 1.000 | – |" in table
+
+
 def _fake_tree(root: Path) -> Path:
     """A tree with a stand-in ``truck_lanes`` and a bench that records which one it imported."""
     (root / "truck_lanes").mkdir(parents=True)
