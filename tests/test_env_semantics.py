@@ -166,3 +166,29 @@ def test_highway_start_state_follows_the_paper() -> None:
         for ln in range(3):
             xs = np.sort(x[lane == ln])
             assert np.all(np.diff(xs) - 4.8 >= 25.0 - 1e-9)
+
+
+def test_episode_end_per_row_of_a_batch() -> None:
+    from truck_lanes.sim import BatchedSim
+    from truck_lanes.sim.layout import E_COLL, E_DIST, E_OFF, E_TIME
+
+    params = SimParams()
+    sim = BatchedSim(params, batch_size=6)
+    rng = np.random.default_rng(0)
+    for row in range(6):
+        sim.reset(row, rng)
+    d_max, limit = params.scenario.d_max, params.scenario.max_duration
+    sim.ego[:, E_DIST], sim.ego[:, E_TIME] = d_max - 1.0, 10.0
+    sim.ego[0, [E_COLL, E_DIST]] = 1.0, d_max  # a crash on the last metre still terminates
+    sim.ego[1, E_OFF] = 1.0
+    sim.ego[2, E_DIST] = d_max  # reaching d_max exactly truncates
+    sim.ego[3, E_TIME] = limit  # so does the time limit
+    sim.ego[4, E_DIST] = np.nextafter(d_max, 0.0)
+    # Rows in any order and subset: the flags follow the rows asked for.
+    rows = np.array([5, 4, 3, 2, 1, 0])
+    terminated, truncated = sim.episode_end(rows)
+    assert terminated.tolist() == [False, False, False, False, True, True]
+    assert truncated.tolist() == [False, False, True, True, False, False]
+    terminated, truncated = sim.episode_end(np.array([2]))
+    assert terminated.dtype == truncated.dtype == np.bool_
+    assert (terminated.tolist(), truncated.tolist()) == ([False], [True])

@@ -301,6 +301,27 @@ def command(
 
 
 @njit(cache=True)
+def episode_end(
+    ego: np.ndarray,
+    rows: np.ndarray,
+    d_max: float,
+    time_limit: float,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+) -> None:
+    """Write each row's ``terminated`` and ``truncated`` flags (see ``BatchedSim.episode_end``).
+
+    A kernel, not numpy on ``ego[rows]``: for the env's single row, the five array operations
+    of the numpy form cost about a fifth of an env step.
+    """
+    for r in range(rows.shape[0]):
+        b = rows[r]
+        term = ego[b, E_COLL] != 0.0 or ego[b, E_OFF] != 0.0
+        terminated[r] = term
+        truncated[r] = not term and (ego[b, E_DIST] >= d_max or ego[b, E_TIME] >= time_limit)
+
+
+@njit(cache=True)
 def observe(
     veh: np.ndarray, ego: np.ndarray, rows: np.ndarray, p: np.ndarray, out: np.ndarray
 ) -> None:
@@ -532,12 +553,10 @@ class BatchedSim:
         A collision or an off-road press terminates. Reaching d_max, checked once per
         decision, or the scenario's time limit truncates (docs/environments.md, "Episode end").
         """
-        ego = self.ego[rows]
-        terminated = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
-        truncated = ~terminated & (
-            (ego[:, E_DIST] >= self.p[P_DMAX])
-            | (ego[:, E_TIME] >= self.params.scenario.max_duration - 1e-9)
-        )
+        terminated = np.empty(len(rows), dtype=np.bool_)
+        truncated = np.empty(len(rows), dtype=np.bool_)
+        time_limit = self.params.scenario.max_duration - 1e-9
+        episode_end(self.ego, rows, self.p[P_DMAX], time_limit, terminated, truncated)
         return terminated, truncated
 
     def status(self, row: int) -> EgoStatus:
