@@ -8,6 +8,7 @@ For one row (the env) and for 1,000 rows (the evaluation harness), best of 7 rep
 
 from __future__ import annotations
 
+import functools
 import timeit
 
 import numpy as np
@@ -25,7 +26,8 @@ def main() -> None:
         rows = np.arange(n, dtype=np.int64)
         sim.episode_end(rows)  # the first call compiles or loads the kernel
         number = 20_000 if n == 1 else 2_000
-        best = min(timeit.repeat(lambda: sim.episode_end(rows), number=number, repeat=7))
+        call = functools.partial(sim.episode_end, rows)
+        best = min(timeit.repeat(call, number=number, repeat=7))
         print(f"{truck_lanes.__file__}: episode_end, {n} rows: {best / number * 1e6:.2f} µs")
 
 
