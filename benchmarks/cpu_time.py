@@ -114,6 +114,18 @@ def _values(rows: list[dict[str, Any]], settings: dict[str, Any], key: str) -> l
     return [float(x) for r in same for x in r.get(key, [])]
 
 
+def _share_greater(after: list[float], before: list[float]) -> str:
+    """Of all (after, before) pairs of repeats, the share where after is larger (ties: half).
+
+    Mann-Whitney's U over the number of pairs: 0.5 when the two sets mix evenly, 0 or 1 when
+    they do not overlap at all. It says how far the trees separate beyond the noise.
+    """
+    if not after or not before:
+        return "–"
+    wins = sum((a > b) + 0.5 * (a == b) for a in after for b in before)
+    return f"{wins / (len(after) * len(before)):.2f}"
+
+
 def summarize(path: Path, after_tree: Path) -> str:
     """The medians of a ``cpu_time_ab.sh`` output, before against after, as a markdown table.
 
@@ -139,15 +151,16 @@ def summarize(path: Path, after_tree: Path) -> str:
         f"{path.name}: before {before[0].get('commit', before[0]['tree'])}, "
         f"after {after[0].get('commit', after[0]['tree'])} "
         f"({len(before)} and {len(after)} processes)",
-        "| figure (CPU time) | before (median) | after (median) | after/before |",
-        "|---|---|---|---|",
+        "| figure (CPU time) | before (median) | after (median) | after/before "
+        "| share of repeat pairs with after > before |",
+        "|---|---|---|---|---|",
     ]
     for label, (settings, k) in figures.items():
         bs, as_ = _values(before, settings, k), _values(after, settings, k)
         b = f"{statistics.median(bs):,.3f}" if bs else "–"
         a = f"{statistics.median(as_):,.3f}" if as_ else "–"
         ratio = f"{statistics.median(as_) / statistics.median(bs):.3f}" if bs and as_ else "–"
-        out.append(f"| {label} | {b} | {a} | {ratio} |")
+        out.append(f"| {label} | {b} | {a} | {ratio} | {_share_greater(as_, bs)} |")
     return "\n".join(out)
 
 

@@ -37,7 +37,7 @@ def test_summary_takes_the_median_of_every_repeat_of_each_tree(tmp_path):
     table = _cpu_time().summarize(_write(tmp_path / "ab.jsonl", rows), after)
     assert "before aaa, after bbb+changes (2 and 2 processes)" in table
     # before: median of 1, 2, 3, 9 = 2.5; after: median of 4, 5, 6 = 5
-    assert "| x | 2.500 | 5.000 | 2.000 |" in table
+    assert "| x | 2.500 | 5.000 | 2.000 | 0.75 |" in table  # 4, 5, 6 beat all but the 9
 
 
 def test_summary_names_the_trees_when_the_checkout_is_not_among_them(tmp_path):
@@ -64,9 +64,17 @@ def test_summary_keeps_figures_of_different_settings_apart(tmp_path):
         {"tree": str(after), "net": "cnn", "sps": [50.0], "eval_s": [1.0]},
     ]
     table = _cpu_time().summarize(_write(tmp_path / "ab.jsonl", rows), after)
-    assert "| sps, net cnn | 100.000 | 50.000 | 0.500 |" in table
-    assert "| sps, net fcnn | 10.000 | 20.000 | 2.000 |" in table
-    assert "| eval_s, net cnn | – | 1.000 | – |" in table
+    assert "| sps, net cnn | 100.000 | 50.000 | 0.500 | 0.00 |" in table
+    assert "| sps, net fcnn | 10.000 | 20.000 | 2.000 | 1.00 |" in table
+    assert "| eval_s, net cnn | – | 1.000 | – | – |" in table
+
+
+def test_summary_says_how_far_the_repeats_of_the_two_trees_overlap(tmp_path):
+    after, before = tmp_path / "after", tmp_path / "before"
+    rows = [{"tree": str(before), "x": [1.0, 3.0]}, {"tree": str(after), "x": [2.0, 3.0]}]
+    table = _cpu_time().summarize(_write(tmp_path / "ab.jsonl", rows), after)
+    # pairs (after, before): (2, 1) yes, (2, 3) no, (3, 1) yes, (3, 3) a tie: 2.5 of 4
+    assert table.splitlines()[-1].endswith("| 0.62 |")
 
 
 def _fake_tree(root: Path) -> Path:
