@@ -1,0 +1,5 @@
+- env=highway
+- agent=agent1
+- net=fcnn
+- seed=4
+- resume=true
