@@ -46,17 +46,18 @@ def load_bench(tree: Path, script: str = "bench_training") -> Any:
     assert spec is not None and spec.loader is not None
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    where = imported_package(tree)
+    where = imported_package()
     if not where.is_relative_to(tree.resolve()):
         raise SystemExit(f"--tree {tree}: truck_lanes was imported from {where}, not that tree")
     return bench
 
 
-def imported_package(tree: Path) -> Path:
+def imported_package() -> Path:
     """The directory of the ``truck_lanes`` this process uses (importing it if need be)."""
     import truck_lanes
 
-    return Path(truck_lanes.__file__ or tree).resolve().parent
+    assert truck_lanes.__file__ is not None
+    return Path(truck_lanes.__file__).resolve().parent
 
 
 def profile_timed_steps(bench: Any, prof: cProfile.Profile) -> None:
@@ -76,12 +77,11 @@ def profile_timed_steps(bench: Any, prof: cProfile.Profile) -> None:
     bench.Timer = ProfilingTimer
 
 
-def sim_cpu_times(tree: Path, args: argparse.Namespace) -> dict[str, list[float]]:
-    """That tree's ``bench_env`` figures in CPU time, ``args.reps`` repeats of each.
+def sim_cpu_times(bench: Any, args: argparse.Namespace) -> dict[str, list[float]]:
+    """A tree's ``bench_env`` figures in CPU time, ``args.reps`` repeats of each.
 
     The first, compiling call of each kernel is made before any timing.
     """
-    bench = load_bench(tree, "bench_env")
     cases = [(s, a) for s in ("highway", "overtake") for a in ("agent1", "agent2")]
     envs = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
     t0 = time.thread_time()
@@ -199,18 +199,16 @@ def main() -> None:
     ).stdout.strip()
     if subprocess.run(["git", "-C", str(tree), "diff", "--quiet", "HEAD"]).returncode:
         commit += "+changes"  # the working tree differs from the commit
-    if args.sim:
-        times = sim_cpu_times(tree, args)
-        where = str(imported_package(tree))
-        print(json.dumps({"tree": str(tree), "commit": commit, "truck_lanes": where, **times}))
-        return
-    bench = load_bench(tree)
+    bench = load_bench(tree, "bench_env" if args.sim else "bench_training")
     record: dict[str, Any] = {
         "tree": str(tree),
         "commit": commit,
-        "truck_lanes": str(imported_package(tree)),
-        "net": args.net,
+        "truck_lanes": str(imported_package()),
     }
+    if args.sim:
+        print(json.dumps({**record, **sim_cpu_times(bench, args)}))
+        return
+    record["net"] = args.net
 
     if args.eval:
         _, model = bench.run("double_dqn", args.net, "linear", 10, 1000)

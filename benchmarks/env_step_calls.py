@@ -1,6 +1,7 @@
 """Python function calls per env step, counted by cProfile: a figure that host noise does not move.
 
-Random actions from a fixed seed, after 300 warm-up steps; prints the calls per step, the
+``bench_env.py``'s env-step loop (random actions, seed 0, a fresh env, so ``gym.make`` and
+the first reset count too), after a warm-up run of 300 steps; prints the calls per step, the
 episodes ended (equal counts in two trees mean the same trajectories) and, with ``--top N``,
 the N most-called functions. Runs against any tree of the code::
 
@@ -14,7 +15,7 @@ import argparse
 import cProfile
 import pstats
 
-import gymnasium as gym
+from bench_env import env_steps_per_second  # the sibling script
 
 import truck_lanes
 
@@ -28,23 +29,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--top", type=int, default=0, help="list the N most-called functions")
     args = ap.parse_args()
-    env = gym.make(args.env, agent=args.agent)
-    env.action_space.seed(0)
-    env.reset(seed=0)
-
-    def run(steps: int) -> int:
-        episodes = 0
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                env.reset()
-                episodes += 1
-        return episodes
-
-    run(300)  # first calls: the kernels' cache load
+    env_steps_per_second(args.env, args.agent, 300)  # first calls: the kernels' cache load
     prof = cProfile.Profile()
     prof.enable()
-    episodes = run(args.steps)
+    episodes = env_steps_per_second(args.env, args.agent, args.steps)["episodes"]
     prof.disable()
     stats = pstats.Stats(prof)
     per_step = stats.total_calls / args.steps  # type: ignore[attr-defined]

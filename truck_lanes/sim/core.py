@@ -71,6 +71,7 @@ from truck_lanes.sim.layout import (
     P_OBS_DV,
     P_OBS_SETPOINT,
     P_RAMP,
+    P_TIME_LIMIT,
     P_VMAX,
     V_ACC,
     V_ACTIVE,
@@ -302,18 +303,14 @@ def command(
 
 @njit(cache=True)
 def episode_end(
-    ego: np.ndarray,
-    rows: np.ndarray,
-    d_max: float,
-    time_limit: float,
-    terminated: np.ndarray,
-    truncated: np.ndarray,
+    ego: np.ndarray, rows: np.ndarray, p: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
 ) -> None:
     """Write each row's ``terminated`` and ``truncated`` flags (see ``BatchedSim.episode_end``).
 
-    A kernel, not numpy on ``ego[rows]``: for the env's single row, the five array operations
-    of the numpy form cost about a fifth of an env step.
+    A kernel, not numpy on ``ego[rows]``: for the env's single row, the array operations of
+    the numpy form cost 31–44 µs, against 95–155 µs for a whole env step (docs/simulator.md).
     """
+    d_max, time_limit = p[P_DMAX], p[P_TIME_LIMIT]
     for r in range(rows.shape[0]):
         b = rows[r]
         term = ego[b, E_COLL] != 0.0 or ego[b, E_OFF] != 0.0
@@ -555,8 +552,7 @@ class BatchedSim:
         """
         terminated = np.empty(len(rows), dtype=np.bool_)
         truncated = np.empty(len(rows), dtype=np.bool_)
-        time_limit = self.params.scenario.max_duration - 1e-9
-        episode_end(self.ego, rows, self.p[P_DMAX], time_limit, terminated, truncated)
+        episode_end(self.ego, rows, self.p, terminated, truncated)
         return terminated, truncated
 
     def status(self, row: int) -> EgoStatus:

@@ -100,6 +100,8 @@ P_BSAFE = _packed(lambda s: s.mobil.b_safe)
 P_OBS_DS = _packed(lambda s: s.obs_range)
 P_OBS_DV = _packed(lambda s: s.obs_speed)
 P_DMAX = _packed(lambda s: s.scenario.d_max)
+# The time limit, less a rounding margin: a run of dt steps reaches it without overshooting.
+P_TIME_LIMIT = _packed(lambda s: s.scenario.max_duration - 1e-9)
 P_OBS_SETPOINT = _packed(lambda s: 1.0 if s.obs_lane_flags == "setpoint" else 0.0)
 P_COLS = len(_PACKED)
 
