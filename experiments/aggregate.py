@@ -11,6 +11,8 @@ it, under ``--out``:
 - ``table2.md`` / ``table2.csv``: the paper's Table II beside ours, with the seeds and the
   steps behind each cell (:func:`experiments.tables.table2`);
 - ``late_training.md`` / ``.csv``: the last five evaluations of each seed beside its final one;
+- ``learning_speed.md`` / ``.csv``: per seed the first evaluation at 99 % collision-free, and
+  the worst evaluation once every seed of the variant had got there;
 - ``before_after.md`` / ``.csv``: envs 0.1 (``results/archive/v0.1/runs``) against 0.2 over the
   same seeds;
 - ``dips.md`` / ``.csv`` and ``figures/target_update_dips.png``: when the collision-free dips
@@ -24,9 +26,9 @@ it, under ``--out``:
   (:mod:`experiments.failure_summary`). A model whose analysis is newer than the model is not
   replayed again (``--force-analysis`` replays all, ``--no-analysis`` none).
 
-and the generated blocks of ``--docs`` (``table2``, ``late``, ``before_after``, ``dips``,
-``failures``, ``per``; a block the document lacks is skipped). Runs of the ``smoke`` experiment are
-left out (``--exclude-experiment``).
+and the generated blocks of ``--docs`` (``table2``, ``late``, ``learning``, ``before_after``,
+``dips``, ``failures``, ``per``; a block the document lacks is skipped). Runs of the ``smoke``
+experiment are left out (``--exclude-experiment``).
 """
 
 from __future__ import annotations
@@ -142,6 +144,15 @@ def aggregate(
     late.to_csv(out / "late_training.csv", index=False)
     (out / "late_training.md").write_text(
         "# The end of training: the last evaluations beside the final one\n\n" + blocks["late"],
+        encoding="utf-8",
+    )
+
+    speed = tables.learning_speed(data)
+    blocks["learning"] = tables.learning_speed_markdown(speed)
+    speed.to_csv(out / "learning_speed.csv", index=False)
+    (out / "learning_speed.md").write_text(
+        "# How soon the seeds learn: the first evaluation at 99 % collision-free\n\n"
+        + blocks["learning"],
         encoding="utf-8",
     )
 

@@ -8,6 +8,7 @@ copy with the most evaluation steps wins, then the first root given.
 
 from __future__ import annotations
 
+import math
 import re
 import warnings
 from collections.abc import Iterable, Sequence
@@ -154,6 +155,19 @@ def final_evaluations(data: pd.DataFrame) -> pd.DataFrame:
         return data.copy()
     idx = data.groupby(list(ID_COLUMNS), sort=True)["timesteps"].idxmax()
     return data.loc[idx.to_numpy()].reset_index(drop=True)
+
+
+def first_step(frame: pd.DataFrame, column: str, threshold: float) -> float:
+    """The first evaluation step at which ``column >= threshold`` (NaN if never).
+
+    Args:
+        frame: One run's evaluations, sorted by ``timesteps``.
+        column: The evaluated quantity, e.g. ``collision_free``.
+        threshold: The value to reach; a tolerance of 1e-12 absorbs the rounding of a
+            fraction of the evaluation episodes.
+    """
+    hit = frame.loc[frame[column] >= threshold - 1e-12, "timesteps"]
+    return float(hit.iloc[0]) if len(hit) else math.nan
 
 
 def cell_rows(data: pd.DataFrame, env: str, agent: str, net: str) -> pd.DataFrame:

@@ -40,7 +40,7 @@ from typing import Any
 
 import pandas as pd
 
-from experiments.loading import DEFAULT_ROOTS, PER_ROOT, RESULTS
+from experiments.loading import DEFAULT_ROOTS, PER_ROOT, RESULTS, first_step
 from experiments.run_dirs import EVALUATIONS_CSV, find_run_dirs, read_run_info
 
 ENVS = ("highway", "overtake")
@@ -128,12 +128,6 @@ def same_env_version(runs: list[Run]) -> list[Run]:
                 continue
             kept.append(r)
     return kept
-
-
-def first_step(frame: pd.DataFrame, column: str, threshold: float) -> float:
-    """The first evaluation step at which ``column >= threshold`` (NaN if never)."""
-    hit = frame.loc[frame[column] >= threshold - 1e-12, "timesteps"]
-    return float(hit.iloc[0]) if len(hit) else math.nan
 
 
 def run_row(run: Run) -> dict[str, Any]:

@@ -608,6 +608,31 @@ def test_failure_summary_counts_each_pattern(tmp_path: Path) -> None:
     assert "| agent2-cnn | 3 | 6 |" in md and "**agent2-cnn, all 1 seeds**" in md
 
 
+def test_learning_speed_finds_each_seeds_first_learned_step_and_the_worst_after(
+    runs_root: Path,
+) -> None:
+    data = loading.load_evaluations([runs_root])
+    speed = tables.learning_speed(data)
+    # agent1-cnn: both seeds at 1.0 from 50k; seed 1 falls to 0.9 at 100k.
+    a1 = cell(speed, "highway", "agent1", "cnn")
+    assert a1["seeds"] == [0, 1] and a1["first_learned"] == [50_000, 50_000]
+    assert a1["all_learned"] == 50_000
+    assert (a1["worst_after"], a1["worst_after_seed"], a1["worst_after_step"]) == (0.9, 1, 100_000)
+    assert (a1["evaluations_at_100"], a1["evaluations"]) == (4, 5)
+    # agent2-cnn: seed 0 reaches 0.99 at 100k, seed 1 (0.97) never does.
+    a2 = cell(speed, "highway", "agent2", "cnn")
+    assert a2["first_learned"][0] == 100_000 and math.isnan(a2["first_learned"][1])
+    assert math.isnan(a2["all_learned"]) and math.isnan(a2["worst_after"])
+    md = tables.learning_speed_markdown(speed)
+    row = "| Highway | Agent1-CNN | 2 | 50k, 50k | 90.0 % from 50k on (seed 1 at 100k) | 4 of 5 |"
+    assert row in md
+    assert "| Highway | Agent2-CNN | 2 | 100k, never | – | 0 of 4 |" in md
+    # A lower threshold counts seed 1 of agent2-cnn as learned at 100k too.
+    low = cell(tables.learning_speed(data, learned=0.95), "highway", "agent2", "cnn")
+    assert low["all_learned"] == 100_000 and low["worst_after"] == pytest.approx(0.97)
+    assert tables.learning_speed_markdown(pd.DataFrame()) == "No runs yet.\n"
+
+
 def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_path: Path) -> None:
     data = loading.load_evaluations([runs_root])
     late = tables.late_training(data, k=2)
