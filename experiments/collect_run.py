@@ -49,8 +49,11 @@ RUN_MODULE = "truck_lanes.run"
 
 _MODEL_STEPS = re.compile(r"^model_(\d+)\.zip$")
 _COPIED_HYDRA_FILES = ("config.yaml", "overrides.yaml")
-# Hydra overrides that only describe how a sweep was launched, not what a run computes.
-_LAUNCH_ONLY = ("hydra/launcher=", "hydra.launcher.", "hydra.sweep.")
+# Hydra overrides that only describe how a run was launched and where it wrote, not what it
+# computes; a run directory given on the command line is a path on the machine that ran it.
+_LAUNCH_ONLY = ("hydra/launcher=", "hydra.launcher.", "hydra.sweep.", "hydra.run.dir=")
+# A restart from a checkpoint: the run it continues is the one the command without it makes.
+_RESUME = ("resume=true", "resume=True", "+resume=true")
 
 
 def final_model(run_dir: Path) -> Path | None:
@@ -84,8 +87,9 @@ def reproduce_command(run_dir: Path) -> str:
     """The text of ``COMMAND.txt``: the command that reruns this run, from its Hydra records.
 
     The task overrides come from ``.hydra/overrides.yaml`` (else ``hydra.overrides.task`` of
-    ``.hydra/hydra.yaml``). Hydra overrides that change what runs (not just how a sweep was
-    launched) are added; the launch-only ones are listed as a comment.
+    ``.hydra/hydra.yaml``). Hydra overrides that change what runs are added; the launch-only
+    ones (the launcher, the sweep or run directory) are listed as a comment, and so is a
+    ``resume=true`` of the last start, since the run it continued is what the command makes.
 
     Args:
         run_dir: A run directory.
@@ -104,7 +108,9 @@ def reproduce_command(run_dir: Path) -> str:
     ]
     kept = [o for o in hydra_overrides if not o.startswith(_LAUNCH_ONLY)]
     launch = [o for o in hydra_overrides if o.startswith(_LAUNCH_ONLY)]
-    words = ["python", "-m", RUN_MODULE, *(str(o) for o in task), *kept]
+    resumed = any(str(o) in _RESUME for o in task)
+    task = [str(o) for o in task if str(o) not in _RESUME]
+    words = ["python", "-m", RUN_MODULE, *task, *kept]
     lines = [
         "# The command that made this run (from .hydra/overrides.yaml and .hydra/hydra.yaml),",
         "# to run from the repository root. Add resume=true to continue a run in place (the",
@@ -116,6 +122,11 @@ def reproduce_command(run_dir: Path) -> str:
         lines.append(
             f"# It was {where} of a multirun sweep; the command reruns just this job "
             "(with -m, into the sweep's folder)."
+        )
+    if resumed:
+        lines.append(
+            "# Its last start continued it from a checkpoint with resume=true (run.log names "
+            "the step of each restart)."
         )
     if launch:
         lines.append("# Launched with: " + " ".join(shlex.quote(o) for o in launch))

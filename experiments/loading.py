@@ -232,3 +232,19 @@ def wall_minutes(run_dir: Path) -> float | None:
         return None
     h, m, s = (int(x) for x in found[-1])
     return h * 60 + m + s / 60
+
+
+_RESUME_LINE = re.compile(r"resuming from \S+ \(step ([\d,]+),")
+
+
+def resumed_at(run_dir: Path) -> list[int]:
+    """The steps from which a run was continued (``resume=true``), in order [steps].
+
+    Read from the ``resuming from ...`` lines that ``truck_lanes.run`` writes to ``run.log``
+    at each restart from a checkpoint; empty for a run trained in one go or without a log.
+    """
+    log = run_dir / "run.log"
+    if not log.is_file():
+        return []
+    text = log.read_text(encoding="utf-8", errors="replace")
+    return [int(x.replace(",", "")) for x in _RESUME_LINE.findall(text)]

@@ -474,6 +474,27 @@ def test_collect_copies_the_right_files(runs_root: Path, tmp_path: Path) -> None
     assert any("hydra/launcher=local" in line for line in command[:-1])
 
 
+def test_command_of_a_resumed_run_is_the_command_that_made_it(
+    runs_root: Path, tmp_path: Path
+) -> None:
+    src = runs_root / "paper_highway" / "highway" / "agent1-cnn" / "seed1"
+    hydra_dir = src / ".hydra"
+    task = ["env=highway", "agent=agent1", "net=cnn", "seed=1", "resume=true"]
+    (hydra_dir / "overrides.yaml").write_text(yaml.safe_dump(task))
+    hydra_yaml = yaml.safe_load((hydra_dir / "hydra.yaml").read_text())
+    hydra_yaml["hydra"]["mode"] = "RUN"
+    hydra_yaml["hydra"]["overrides"] = {
+        "hydra": ["hydra.run.dir=/elsewhere/outputs/seed1", "hydra.mode=RUN"],
+        "task": task,
+    }
+    (hydra_dir / "hydra.yaml").write_text(yaml.safe_dump(hydra_yaml))
+    command = collect_run.reproduce_command(src).splitlines()
+    assert command[-1] == "python -m truck_lanes.run env=highway agent=agent1 net=cnn seed=1"
+    comments = "\n".join(command[:-1])
+    assert "continued it from a checkpoint with resume=true" in comments
+    assert "# Launched with: hydra.run.dir=/elsewhere/outputs/seed1" in comments
+
+
 def test_collect_takes_the_last_checkpoint_without_final_model(
     runs_root: Path, tmp_path: Path
 ) -> None:
@@ -631,6 +652,25 @@ def test_learning_speed_finds_each_seeds_first_learned_step_and_the_worst_after(
     low = cell(tables.learning_speed(data, learned=0.95), "highway", "agent2", "cnn")
     assert low["all_learned"] == 100_000 and low["worst_after"] == pytest.approx(0.97)
     assert tables.learning_speed_markdown(pd.DataFrame()) == "No runs yet.\n"
+
+
+def test_runs_md_lists_the_steps_a_run_was_resumed_from(runs_root: Path) -> None:
+    run_dir = runs_root / "paper_highway" / "highway" / "agent2-cnn" / "seed1"
+    # Two restarts, in the format truck_lanes.run logs them, with a done line at the end.
+    (run_dir / "run.log").write_text(
+        "[t][truck_lanes.run][INFO] - training agent2-cnn on highway, seed 1\n"
+        "[t][truck_lanes.run][INFO] - resuming from model_50000.zip (step 50,000, "
+        "50,000 transitions in replay)\n"
+        "[t][truck_lanes.run][INFO] - resuming from model_1234567.zip (step 1,234,567, "
+        "500,000 transitions in replay)\n"
+        "[t][truck_lanes.run][INFO] - done: 100,000 steps in 0:02:00 (800 steps/s)\n"
+    )
+    assert loading.resumed_at(run_dir) == [50_000, 1_234_567]
+    assert loading.resumed_at(runs_root) == []  # no run.log there
+    md = tables.runs_markdown(loading.load_evaluations([runs_root]))
+    rows = {line.split(" | ")[2]: line for line in md.splitlines() if "| Agent2-CNN |" in line}
+    assert "| 2 | 50,000, 1,234,567 |" in rows["1"]
+    assert f"| {tables.DASH} |" in rows["0"]  # trained in one go
 
 
 def test_late_training_summarises_the_last_k_evaluations(runs_root: Path, tmp_path: Path) -> None:
