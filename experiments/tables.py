@@ -340,11 +340,13 @@ def learning_speed(data: pd.DataFrame, learned: float = LEARNED) -> pd.DataFrame
         learned: The collision-free fraction that counts as learned.
 
     Returns:
-        One row per (env, agent, net): ``seeds`` and ``first_learned`` (lists in seed order;
-        NaN for a seed that never got there), ``all_learned`` (the latest of those steps; NaN
-        if a seed never got there) [steps], ``worst_after`` with ``worst_after_seed`` and
-        ``worst_after_step`` (the worst evaluation from ``all_learned`` on), and
-        ``evaluations_at_100`` and ``evaluations`` (sums over the seeds).
+        One row per (env, agent, net): ``seeds`` (the seeds, space-separated, as in the other
+        tables), ``first_learned/seed<k>`` per seed found in any variant (NaN for a seed that
+        never got there or has no run of this variant) [steps], ``all_learned`` (the latest of
+        those steps; NaN if a seed never got there) [steps], ``worst_after`` with
+        ``worst_after_seed`` and ``worst_after_step`` (the worst evaluation from
+        ``all_learned`` on), and ``evaluations_at_100`` and ``evaluations`` (sums over the
+        seeds).
     """
     rows: list[dict[str, Any]] = []
     for (env, agent, net), cell in data.groupby(["env", "agent", "net"], sort=True):
@@ -367,8 +369,8 @@ def learning_speed(data: pd.DataFrame, learned: float = LEARNED) -> pd.DataFrame
                 "net": net,
                 "variant": variant_label(str(agent), str(net)),
                 "n_seeds": len(seeds),
-                "seeds": seeds,
-                "first_learned": firsts,
+                "seeds": " ".join(str(k) for k in seeds),
+                **{f"first_learned/seed{k}": f for k, f in zip(seeds, firsts, strict=True)},
                 "all_learned": all_learned,
                 "worst_after": worst,
                 "worst_after_seed": worst_seed,
@@ -377,7 +379,14 @@ def learning_speed(data: pd.DataFrame, learned: float = LEARNED) -> pd.DataFrame
                 "evaluations": len(cell),
             }
         )
-    return pd.DataFrame(rows)
+    table = pd.DataFrame(rows)
+    per_seed = sorted(
+        (c for c in table.columns if c.startswith("first_learned/")),
+        key=lambda c: int(c.removeprefix("first_learned/seed")),
+    )
+    rest = [c for c in table.columns if not c.startswith("first_learned/")]
+    at = rest.index("all_learned")
+    return table[[*rest[:at], *per_seed, *rest[at:]]]
 
 
 def learning_speed_markdown(speed: pd.DataFrame, learned: float = LEARNED) -> str:
@@ -394,24 +403,24 @@ def learning_speed_markdown(speed: pd.DataFrame, learned: float = LEARNED) -> st
         "evaluations at 100 %",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in speed.itertuples(index=False):
-        firsts = ", ".join(
-            "never" if math.isnan(f) else _short_steps(int(f)) for f in r.first_learned
-        )
-        if math.isnan(r.worst_after):
+    for r in speed.to_dict("records"):
+        steps = [r[f"first_learned/seed{k}"] for k in str(r["seeds"]).split()]
+        firsts = ", ".join("never" if math.isnan(f) else _short_steps(int(f)) for f in steps)
+        if math.isnan(r["worst_after"]):
             worst = DASH
         else:
             worst = (
-                f"{_pct(r.worst_after)} from {_short_steps(int(r.all_learned))} on "
-                f"(seed {r.worst_after_seed:.0f} at {_short_steps(int(r.worst_after_step))})"
+                f"{_pct(r['worst_after'])} from {_short_steps(int(r['all_learned']))} on "
+                f"(seed {r['worst_after_seed']:.0f} at "
+                f"{_short_steps(int(r['worst_after_step']))})"
             )
         cells = [
-            ENV_TITLES.get(str(r.env), str(r.env)),
-            str(r.variant),
-            str(r.n_seeds),
+            ENV_TITLES.get(str(r["env"]), str(r["env"])),
+            str(r["variant"]),
+            str(r["n_seeds"]),
             firsts,
             worst,
-            f"{r.evaluations_at_100} of {r.evaluations}",
+            f"{r['evaluations_at_100']} of {r['evaluations']}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     note = (

@@ -636,13 +636,14 @@ def test_learning_speed_finds_each_seeds_first_learned_step_and_the_worst_after(
     speed = tables.learning_speed(data)
     # agent1-cnn: both seeds at 1.0 from 50k; seed 1 falls to 0.9 at 100k.
     a1 = cell(speed, "highway", "agent1", "cnn")
-    assert a1["seeds"] == [0, 1] and a1["first_learned"] == [50_000, 50_000]
+    assert a1["seeds"] == "0 1"
+    assert (a1["first_learned/seed0"], a1["first_learned/seed1"]) == (50_000, 50_000)
     assert a1["all_learned"] == 50_000
     assert (a1["worst_after"], a1["worst_after_seed"], a1["worst_after_step"]) == (0.9, 1, 100_000)
     assert (a1["evaluations_at_100"], a1["evaluations"]) == (4, 5)
     # agent2-cnn: seed 0 reaches 0.99 at 100k, seed 1 (0.97) never does.
     a2 = cell(speed, "highway", "agent2", "cnn")
-    assert a2["first_learned"][0] == 100_000 and math.isnan(a2["first_learned"][1])
+    assert a2["first_learned/seed0"] == 100_000 and math.isnan(a2["first_learned/seed1"])
     assert math.isnan(a2["all_learned"]) and math.isnan(a2["worst_after"])
     md = tables.learning_speed_markdown(speed)
     row = "| Highway | Agent1-CNN | 2 | 50k, 50k | 90.0 % from 50k on (seed 1 at 100k) | 4 of 5 |"
