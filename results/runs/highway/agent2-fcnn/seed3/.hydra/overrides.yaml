@@ -1,0 +1,5 @@
+- env=highway
+- agent=agent2
+- net=fcnn
+- seed=3
+- resume=true
