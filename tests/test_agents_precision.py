@@ -84,6 +84,7 @@ def test_one_bf16_update_stays_within_the_stated_tolerance_of_fp32(net):
     q32 = q_forward(m._m_online.spec, m._m_online.params, x)[0]
     q16 = q_forward(m._m_online.spec, m._m_online.params, x, th.bfloat16)[0]
     assert q16.dtype == th.float32
+    q16, q32 = q16.detach(), q32.detach()
     assert float((q16 - q32).abs().max()) <= 2e-2 * float(q32.abs().max())
 
 

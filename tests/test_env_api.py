@@ -104,6 +104,8 @@ def test_step_before_reset_raises() -> None:
         ({"reward": {"colision": -5}}, r"unknown field reward\.'colision'"),
     ],
 )
+# gym.make warns of an unknown render mode before the env's own check refuses it.
+@pytest.mark.filterwarnings("ignore:.*render_mode='video'.*:UserWarning")
 def test_bad_constructor_argument_names_the_argument(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         gym.make("TruckHighway-v0", **kwargs)
