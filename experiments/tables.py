@@ -379,6 +379,8 @@ def learning_speed(data: pd.DataFrame, learned: float = LEARNED) -> pd.DataFrame
                 "evaluations": len(cell),
             }
         )
+    if not rows:
+        return pd.DataFrame()
     table = pd.DataFrame(rows)
     per_seed = sorted(
         (c for c in table.columns if c.startswith("first_learned/")),

@@ -652,7 +652,8 @@ def test_learning_speed_finds_each_seeds_first_learned_step_and_the_worst_after(
     # A lower threshold counts seed 1 of agent2-cnn as learned at 100k too.
     low = cell(tables.learning_speed(data, learned=0.95), "highway", "agent2", "cnn")
     assert low["all_learned"] == 100_000 and low["worst_after"] == pytest.approx(0.97)
-    assert tables.learning_speed_markdown(pd.DataFrame()) == "No runs yet.\n"
+    empty = tables.learning_speed(data.iloc[0:0])
+    assert empty.empty and tables.learning_speed_markdown(empty) == "No runs yet.\n"
 
 
 def test_runs_md_lists_the_steps_a_run_was_resumed_from(runs_root: Path) -> None:
