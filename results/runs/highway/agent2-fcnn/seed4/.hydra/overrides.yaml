@@ -1,0 +1,4 @@
+- env=highway
+- agent=agent2
+- net=fcnn
+- seed=4
