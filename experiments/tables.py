@@ -357,8 +357,8 @@ def learning_speed(data: pd.DataFrame, learned: float = LEARNED) -> pd.DataFrame
         ]
         all_learned = math.nan if any(math.isnan(f) for f in firsts) else max(firsts)
         worst, worst_seed, worst_step = math.nan, math.nan, math.nan
-        after = cell[cell["timesteps"] >= all_learned] if not math.isnan(all_learned) else None
-        if after is not None and len(after):
+        if not math.isnan(all_learned):  # a step of some seed, so ``after`` is never empty
+            after = cell[cell["timesteps"] >= all_learned]
             i = after["collision_free"].idxmin()
             worst = float(after.loc[i, "collision_free"])
             worst_seed, worst_step = int(after.loc[i, "seed"]), int(after.loc[i, "timesteps"])
