@@ -91,6 +91,21 @@ def test_paper_run_lengths_and_run_dir(agent, net, steps, hidden):
     assert cfg.hydra.sweep.subdir == f"overtake/{agent}-{net}/seed3"
 
 
+def test_help_lists_every_config_group_of_conf_with_its_options(tmp_path):
+    from truck_lanes.run import config_groups, help_text
+
+    text = help_text()
+    assert "  replay: per, uniform  (" in text
+    assert "agent_net:" not in text  # chosen by ${agent}_${net}, not by the user
+    # A group added to conf/ shows without anyone editing the help text.
+    conf = tmp_path / "conf"
+    for group, option in (("agent", "a1"), ("new_group", "x"), ("new_group", "y")):
+        (conf / group).mkdir(parents=True, exist_ok=True)
+        (conf / group / f"{option}.yaml").write_text("name: n\n")
+    (conf / "config.yaml").write_text("defaults:\n  - agent: a1\n")
+    assert config_groups(conf) == {"agent": ["a1"], "new_group": ["x", "y"]}
+
+
 def test_smoke_experiment_is_small():
     cfg = compose_cfg("experiment=smoke")
     assert cfg.train.total_timesteps <= 3000 and cfg.eval.n_episodes <= 50

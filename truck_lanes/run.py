@@ -1,9 +1,8 @@
 """Train one of the paper's agents: ``python -m truck_lanes.run agent=agent1 net=fcnn seed=3``.
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
-hyperparameters (docs/training.md). Config groups (``conf/``): ``agent`` (agent1, agent2),
-``net`` (fcnn, cnn), ``env`` (highway, overtake), ``replay`` (uniform, per; docs/training.md)
-and ``experiment`` (e.g. ``smoke``, a tiny run).
+hyperparameters (docs/training.md). The config groups are the folders of ``conf/`` (``agent``,
+``net``, ``env``, ``replay``, ``experiment``, ...); ``--help`` lists them with their options.
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
 
@@ -131,16 +130,9 @@ def help_text() -> str:
         "",
         "Config groups (group=option):",
     ]
-    groups = {
-        "agent": "the agent, i.e. its action space",
-        "net": "the Q-network",
-        "env": "the scenario",
-        "experiment": "a preset: the paper's sweeps, or smoke (a tiny run)",
-        "hydra/launcher": "how a -m sweep runs its jobs (docs/sweeps.md)",
-    }
-    for group, what in groups.items():
-        options = sorted(p.stem for p in (conf / group).glob("*.yaml")) if conf else []
-        lines.append(f"  {group}: {', '.join(options)}  ({what})")
+    for group, options in config_groups(conf).items():
+        what = GROUP_HELP.get(group)
+        lines.append(f"  {group}: {', '.join(options)}" + (f"  ({what})" if what else ""))
     lines += ["", "Fields (key=default  meaning):"]
     lines += describe_fields(RunConfig)
     lines += [
@@ -150,6 +142,43 @@ def help_text() -> str:
         "Hydra's own options.",
     ]
     return "\n".join(lines)
+
+
+GROUP_HELP = {
+    "agent": "the agent, i.e. its action space",
+    "net": "the Q-network",
+    "env": "the scenario",
+    "replay": "the replay memory: uniform, the paper's, or prioritized; docs/training.md",
+    "experiment": "a preset: the paper's sweeps, or smoke, a tiny run",
+    "hydra/launcher": "how a -m sweep runs its jobs; docs/sweeps.md",
+}
+"""What ``--help`` says of each config group; the groups themselves come from ``conf/``."""
+
+
+def config_groups(conf: Path | None) -> dict[str, list[str]]:
+    """The config groups a user chooses from, with their options, read from ``conf``.
+
+    Every folder below ``conf`` that holds YAML files is a group, except those that the
+    primary config selects by interpolation (``agent_net: ${agent}_${net}``): they follow
+    from the other groups.
+    """
+    if conf is None or not conf.is_dir():
+        return {}
+    defaults = OmegaConf.load(conf / "config.yaml").get("defaults", [])
+    derived = set()
+    for entry in defaults:
+        if isinstance(entry, DictConfig):
+            for key, value in entry.items_ex(resolve=False):
+                if "${" in str(value):
+                    derived.add(str(key).removeprefix("optional "))
+    groups = {}
+    for folder in sorted(p.parent for p in conf.rglob("*.yaml") if p.parent != conf):
+        group = folder.relative_to(conf).as_posix()
+        if group not in derived and group not in groups:
+            groups[group] = sorted(p.stem for p in folder.glob("*.yaml"))
+    # The groups a run needs first, in the order of the primary config's defaults.
+    order = [*GROUP_HELP, *groups]
+    return {g: groups[g] for g in sorted(groups, key=order.index)}
 
 
 def _conf_dir() -> Path | None:
