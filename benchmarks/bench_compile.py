@@ -82,7 +82,11 @@ def main() -> None:
             runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
             print(f"[{net}] compile {runs[-1]['compile_s']:.1f} s", flush=True)
         compile_s = [r["compile_s"] for r in runs]
-        record[net] = {"runs": runs, "compile_s_min": min(compile_s), "compile_s_max": max(compile_s)}
+        record[net] = {
+            "runs": runs,
+            "compile_s_min": min(compile_s),
+            "compile_s_max": max(compile_s),
+        }
     record["load_average_at_end"] = os.getloadavg()
     text = json.dumps(record, indent=1)
     print(text)

@@ -1,4 +1,4 @@
-"""Kernels of the FCNN update in isolation (issue 11): matmul layouts, bfloat16, RMSprop.
+"""Kernels of the FCNN update in isolation: matmul layouts, bfloat16, RMSprop.
 
 Thread CPU time (``time.thread_time``), best of several trials, one thread, flushed
 denormals, so that time slices lost to other processes on a loaded machine do not count.

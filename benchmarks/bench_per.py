@@ -1,4 +1,4 @@
-"""Cost of prioritized replay per training step, as a ratio to uniform replay (issue 12).
+"""Cost of prioritized replay per training step, as a ratio to uniform replay.
 
 Two measurements, each variant repeated in turn (A B C A B C ...) so that a loaded machine
 slows all of them alike; the ratios of medians taken in the same run are the result.

@@ -1,4 +1,4 @@
-"""End-to-end training speed of DoubleDQN against stock SB3 DQN (issue #3).
+"""End-to-end training speed of DoubleDQN against stock SB3 DQN.
 
 Both run in this process, one after the other, on TruckHighway-v0 with Agent2, one thread,
 flushed denormals. Every DoubleDQN is the model ``python -m truck_lanes.run net=<net>`` trains
@@ -23,10 +23,10 @@ Usage::
     python benchmarks/bench_training.py --only-compiled --eps 0.1   # the late phase
 
 ``--only-compiled`` times the CLI's configurations side by side in one process: the compiled
-update on SB3's ``DummyVecEnv`` (the 0.2.0 default), on ``SingleEnvVecEnv`` (the training
-run's VecEnv since issue 11) and, with it, ``train.precision=bf16``. ``--eps 0.1`` fixes ε at
-its final value for the timed steps (three quarters of a 2M-step run), where the greedy
-action comes from the update; by default ε ≈ 1 (the first steps after learning starts).
+update on SB3's ``DummyVecEnv``, on ``SingleEnvVecEnv`` (the training run's VecEnv) and,
+with it, ``train.precision=bf16``. ``--eps 0.1`` fixes ε at its final value for the timed
+steps (three quarters of a 2M-step run), where the greedy action comes from the update; by
+default ε ≈ 1 (the first steps after learning starts).
 """
 
 from __future__ import annotations

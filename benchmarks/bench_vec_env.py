@@ -1,5 +1,5 @@
 """The VecEnv step around TruckHighway-v0: the env alone, SB3's Monitor + DummyVecEnv, and
-Monitor + SingleEnvVecEnv (issue 11). Random actions, resets included; thread CPU time,
+Monitor + SingleEnvVecEnv. Random actions, resets included; thread CPU time,
 best of 5 trials of 3,000 steps.
 
     python benchmarks/bench_vec_env.py

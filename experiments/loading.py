@@ -24,7 +24,7 @@ RESULTS = REPO / "results"
 DEFAULT_ROOTS = (RESULTS / "runs",)
 """Where the runs of the current envs are looked for when no root is given."""
 PER_ROOT = RESULTS / "runs_per"
-"""The prioritized-replay runs (issue 12), kept apart from the grid's uniform runs."""
+"""The prioritized-replay runs, kept apart from the grid's uniform runs."""
 ARCHIVE_ROOT = RESULTS / "archive" / "v0.1" / "runs"
 """The runs of envs 0.1, the "before" of the before/after table."""
 DEFAULT_EXCLUDED = ("smoke",)

@@ -1,4 +1,4 @@
-"""Prioritized against uniform replay for Agent2-CNN on both cases (issue 12).
+"""Prioritized against uniform replay for Agent2-CNN on both cases.
 
 Usage (from the repository root)::
 

@@ -1,4 +1,4 @@
-"""Prioritized experience replay (issue 12): the trees, sampling, weights, β and the DQN seam."""
+"""Prioritized experience replay: the trees, sampling, weights, β and the DQN seam."""
 
 import pickle
 

@@ -1,4 +1,4 @@
-"""experiments/per_comparison.py on synthetic run folders (issue 12)."""
+"""experiments/per_comparison.py on synthetic run folders."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 # @package _global_
-# Does train.precision=bf16 learn like fp32? (issue 11; docs/training.md, "bf16")
+# Does train.precision=bf16 learn like fp32? (docs/training.md, "The FCNN update, `train.precision=bf16` and the rollout")
 # Agent2-FCNN on the highway, 2 seeds x {fp32, bf16}, 1M steps each, the paper's settings
 # otherwise; compare the evaluation curves (evaluations.csv) with the seed-to-seed spread.
 #

@@ -1,5 +1,5 @@
 # @package _global_
-# Prioritized experience replay for Agent2-CNN on both cases (issue 12; docs/training.md,
+# Prioritized experience replay for Agent2-CNN on both cases (docs/training.md,
 # "Prioritized experience replay"): 2 cases x seeds 0, 1, 2 = 6 runs of the paper's 2M steps,
 # evaluated like the grid's (every 50k steps on 1,000 episodes), to compare with the uniform
 # grid runs of the same seeds:
