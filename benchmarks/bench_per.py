@@ -37,8 +37,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from bench_training import run_config  # the sibling script: one home for the bench's model
-from stable_baselines3.common.callbacks import BaseCallback
+from bench_training import Timer, run_config  # the sibling script: one home for both
 
 import truck_lanes  # noqa: F401  (registers the envs)
 from truck_lanes.agents import DoubleDQN, PaperReplayBuffer, training
@@ -47,26 +46,6 @@ from truck_lanes.agents.vec_env import wrap_single_env
 
 OBS = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
 ACT = gym.spaces.Discrete(6)
-
-
-class Timer(BaseCallback):
-    """Env steps per second from ``start_at`` to the end of ``learn``."""
-
-    def __init__(self, start_at: int) -> None:
-        super().__init__()
-        self.start_at = start_at
-        self.t0: float | None = None
-        self.n0 = 0
-        self.rate = 0.0
-
-    def _on_step(self) -> bool:
-        if self.t0 is None and self.num_timesteps >= self.start_at:
-            self.t0, self.n0 = time.perf_counter(), self.num_timesteps
-        return True
-
-    def _on_training_end(self) -> None:
-        assert self.t0 is not None
-        self.rate = (self.model.num_timesteps - self.n0) / (time.perf_counter() - self.t0)
 
 
 def make_model(
@@ -97,7 +76,7 @@ def train_rate(
         fill(buf, full)
     timer = Timer(warmup + 200)
     model.learn(warmup + 200 + steps, callback=timer)
-    return timer.rate
+    return timer.steps_per_second
 
 
 def fill(buf: PaperReplayBuffer, n: int) -> None:

@@ -82,8 +82,9 @@ def sim_cpu_times(bench: Any, args: argparse.Namespace) -> dict[str, list[float]
 
     The first, compiling call of each kernel is made before any timing.
     """
+    from truck_lanes import ENV_IDS as envs  # the tree's own package, which bench imported
+
     cases = [(s, a) for s in ("highway", "overtake") for a in ("agent1", "agent2")]
-    envs = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
     t0 = time.thread_time()
     for s, a in cases:
         bench.env_steps_per_second(envs[s], a, 100)

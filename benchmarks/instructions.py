@@ -20,11 +20,9 @@ import sys
 
 import gymnasium as gym
 
-import truck_lanes  # noqa: F401  (registers the envs)
+from truck_lanes import ENV_IDS  # importing the package registers the envs
 from truck_lanes.envs.evaluation import evaluate, reference_episodes
 from truck_lanes.envs.policies import make_policy
-
-ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
 
 
 def callgrind(switch: str) -> None:

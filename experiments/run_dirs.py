@@ -2,8 +2,8 @@
 
 Shared by ``aggregate.py`` and ``collect_run.py``. A run directory is any folder that holds an
 ``evaluations.csv`` (docs/CONTRACTS.md). :func:`read_run_info` reads its identity from
-``run.json`` (docs/runs.md), which every run since truck_lanes 0.3 writes. For older runs (the
-0.1 archive, the 0.2 grid) :func:`synthesize_run_json` builds the same record from
+``run.json`` (docs/runs.md), which the training run writes. For runs made before it did (the
+0.1 archive, most of the 0.2 grid) :func:`synthesize_run_json` builds the same record from
 
 1. ``.hydra/hydra.yaml`` (``hydra.runtime.choices`` of the ``env``/``agent``/``net`` groups),
 2. ``.hydra/config.yaml`` (seed, experiment, total steps, the env's ``sim``/``reward``
@@ -33,6 +33,8 @@ RUN_JSON = "run.json"
 """File name of a run's self-description (docs/runs.md)."""
 
 ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
+"""``truck_lanes.ENV_IDS``, restated since this module reads runs without the package; a test
+checks that the two agree."""
 
 ENVS = ("highway", "overtake")
 """Canonical scenario names, as in ``conf/env/<name>.yaml``."""

@@ -1,28 +1,12 @@
 import pickle
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
 
 from truck_lanes.agents import DoubleDQN, PaperReplayBuffer, net_policy_kwargs
 
+from .fixtures import ACT, OBS, add
 from .stub_env import StubTruckEnv
-
-OBS = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
-ACT = gym.spaces.Discrete(6)
-
-
-def add(buf, k, *, done=False, truncated=False):
-    obs = np.full((1, 27), k, np.float32)
-    buf.add(
-        obs,
-        obs + 0.5,
-        np.array([k % 6]),
-        np.array([float(k)]),
-        np.array([done]),
-        [{"TimeLimit.truncated": truncated}],
-    )
 
 
 def test_drop_last_transition_leaves_out_truncated_and_keeps_terminal():

@@ -1,39 +1,19 @@
 import copy
-import functools
 import os
 import shutil
-from typing import NamedTuple
 
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.logger import configure
 
-from truck_lanes.agents import DoubleDQN, net_policy_kwargs
+from truck_lanes.agents import DoubleDQN
 from truck_lanes.agents.buffers import PaperReplayBuffer
 from truck_lanes.agents.manual import ManualQNet
+from truck_lanes.agents.per import PrioritizedReplayBufferSamples
 
+from .fixtures import trained
 from .stub_env import StubTruckEnv
-
-
-def trained(net: str, manual: bool | None = None) -> DoubleDQN:
-    """A model past 200 updates of the hand-written engine, uncompiled (or autograd)."""
-    return copy.deepcopy(_trained(net, manual))
-
-
-@functools.cache
-def _trained(net: str, manual: bool | None) -> DoubleDQN:
-    m = DoubleDQN(
-        env=StubTruckEnv("agent2"),
-        policy_kwargs=net_policy_kwargs(net),
-        buffer_size=5000,
-        learning_starts=100,
-        seed=0,
-        manual_grad=manual,
-        compile_update=False,
-    )
-    m.learn(300)
-    return m
 
 
 def autograd_copy(m: DoubleDQN) -> DoubleDQN:
@@ -50,18 +30,6 @@ needs_cxx = pytest.mark.skipif(
 )
 
 
-class WeightedSamples(NamedTuple):
-    """SB3's ReplayBufferSamples plus what a prioritized buffer adds."""
-
-    observations: th.Tensor
-    actions: th.Tensor
-    next_observations: th.Tensor
-    dones: th.Tensor
-    rewards: th.Tensor
-    weights: th.Tensor
-    indices: np.ndarray
-
-
 class WeightedBuffer(PaperReplayBuffer):
     """A stand-in for prioritized replay: uniform draws, given weights, updates recorded."""
 
@@ -71,7 +39,9 @@ class WeightedBuffer(PaperReplayBuffer):
     def sample(self, batch_size, env=None):
         idx = self.sample_indices(batch_size)  # the draws of uniform sampling
         rows = [t.index_select(0, idx) for t in self.storage()]
-        return WeightedSamples(*rows, weights=self.weight_of(idx), indices=idx.numpy())
+        return PrioritizedReplayBufferSamples(
+            *rows, weights=self.weight_of(idx), indices=idx.numpy()
+        )
 
     def update_priorities(self, indices, td_abs):
         self.priority_updates.append((np.array(indices), th.as_tensor(td_abs).clone()))

@@ -2,7 +2,6 @@
 
 import pickle
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -17,10 +16,8 @@ from truck_lanes.agents.per import (
     SumMinTree,
 )
 
+from .fixtures import ACT, OBS, add
 from .stub_env import StubTruckEnv
-
-OBS = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
-ACT = gym.spaces.Discrete(6)
 
 CHI2_DF7_P001 = 24.322
 """The 99.9 % quantile of χ² with 7 degrees of freedom (8 cells)."""
@@ -29,18 +26,6 @@ CHI2_DF7_P001 = 24.322
 def per_buffer(size=100, **kw):
     kw.setdefault("reports_td_errors", True)
     return PrioritizedReplayBuffer(size, OBS, ACT, device="cpu", **kw)
-
-
-def add(buf, k, *, done=False, truncated=False):
-    obs = np.full((1, 27), k, np.float32)
-    buf.add(
-        obs,
-        obs + 0.5,
-        np.array([k % 6]),
-        np.array([float(k)]),
-        np.array([done]),
-        [{"TimeLimit.truncated": truncated}],
-    )
 
 
 def chi2(counts, probs):

@@ -10,6 +10,7 @@ from truck_lanes.agents import manual as manual_mod
 from truck_lanes.agents.config import TrainConfig
 from truck_lanes.agents.manual import FusedUpdate, q_forward, resolve_precision
 
+from .fixtures import trained
 from .stub_env import StubTruckEnv
 
 # The tolerance docs/training.md states for one update in bfloat16 against float32
@@ -18,20 +19,6 @@ STEP_TOL = 0.20
 """Relative difference of the parameter step, ‖Δθ_bf16 − Δθ_fp32‖ / ‖Δθ_fp32‖."""
 LOSS_TOL = 1e-2
 """Relative difference of the mini-batch loss."""
-
-
-def trained(net: str) -> DoubleDQN:
-    m = DoubleDQN(
-        env=StubTruckEnv("agent2"),
-        policy_kwargs=net_policy_kwargs(net),
-        buffer_size=5000,
-        learning_starts=100,
-        seed=0,
-        # Only the learned weights and the filled buffer are used: no compile needed.
-        compile_update=False,
-    )
-    m.learn(300)
-    return m
 
 
 def one_update(m: DoubleDQN, mm_dtype, idx):

@@ -143,6 +143,22 @@ def test_info_carries_reward_terms_distance_speed_and_flags() -> None:
         assert key in info
 
 
+@pytest.mark.parametrize(
+    ("sim", "reward", "scale"),
+    [
+        ({"decision_interval": 2.0}, {}, 2.0 * 25.0),  # Δt·v_max follows Δt
+        ({"scenario": {"ego_max_speed": 30.0}}, {}, 30.0),  # and v_max
+        ({"decision_interval": 2.0}, {"progress_scale": 10.0}, 10.0),  # unless given
+    ],
+)
+def test_progress_is_distance_over_dt_times_v_max(sim, reward, scale) -> None:
+    env = gym.make("TruckHighway-v0", agent="agent1", sim=sim, reward=reward)
+    env.reset(seed=2)
+    _, _, _, _, info = env.step(0)
+    assert info["distance"] > 0
+    assert info["rewards"]["progress"] == pytest.approx(info["distance"] / scale)
+
+
 def test_rejection_rule_fires_on_an_unavoidable_start() -> None:
     params = SimParams()
     fast_behind = scene([(-15.0, 1, 33.0)], ego_speed=16.0)  # 3.4 m gap, 17 m/s faster

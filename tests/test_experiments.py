@@ -183,6 +183,12 @@ def cell(table: pd.DataFrame, env: str, agent: str, net: str) -> pd.Series:
     return sel.iloc[0]
 
 
+def test_run_dirs_env_ids_are_the_packages():
+    import truck_lanes
+
+    assert run_dirs.ENV_IDS == truck_lanes.ENV_IDS
+
+
 def test_table2_mean_std_n_steps(runs_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "results"
     table = aggregate.aggregate([runs_root], out, figures_on=False)

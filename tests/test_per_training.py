@@ -1,4 +1,4 @@
-"""PER through DoubleDQN and the CLI (issue 12): smoke runs, save/load/resume, uniform unchanged."""
+"""PER through DoubleDQN and the CLI: smoke runs, save/load/resume, uniform unchanged."""
 
 import csv
 import hashlib
@@ -158,10 +158,20 @@ def versions() -> dict[str, str]:
     }
 
 
-def test_replay_uniform_smoke_run_is_bit_for_bit_the_one_from_before_per(tmp_path):
+def test_replay_uniform_smoke_run_matches_the_recorded_uniform_run(tmp_path):
+    """``replay=uniform`` reproduces, bit for bit, a smoke run recorded without any PER code.
+
+    Bit-for-bit results hold only for the library versions that recorded them, so on any
+    other torch, SB3 or numpy this test is SKIPPED and says so in the summary of every run
+    (``-rfEs`` in pyproject.toml's addopts); to check new versions, re-record ``BASELINE``
+    with them on a checkout of its ``recorded_at_commit``.
+    """
     base = json.loads(BASELINE.read_text())
     if base["versions"] != versions():
-        pytest.skip(f"baseline recorded with {base['versions']}, here {versions()}")
+        pytest.skip(
+            f"NOT CHECKED: uniform replay bit for bit against {BASELINE.name}, which was "
+            f"recorded with {base['versions']}; this venv has {versions()}"
+        )
     res = subprocess.run(
         [
             sys.executable,

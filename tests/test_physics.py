@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -163,14 +164,18 @@ def test_packed_parameters_have_one_index_each() -> None:
     from truck_lanes.sim import layout
     from truck_lanes.sim.params import overtake_scenario
 
-    indices = {v for k, v in vars(layout).items() if k.startswith("P_") and k != "P_COLS"}
-    assert indices == set(range(layout.P_COLS))
+    names = {k: v for k, v in vars(layout).items() if k.startswith("P_") and k != "P_COLS"}
+    # An alias (P_X = P_Y) would leave a slot without a name of its own and repeat an index.
+    assert sorted(names.values()) == list(range(layout.P_COLS))
+    # Every packed slot is read by a kernel (p[P_X]): a slot that nothing reads is dead.
+    sources = "\n".join(f.read_text() for f in Path(layout.__file__).parent.glob("*.py"))
+    assert [k for k in names if not re.search(rf"\[\s*{k}\s*\]", sources)] == []
     params = SimParams(scenario=overtake_scenario())
     p = layout.pack_params(params)
     assert p.shape == (layout.P_COLS,)
     assert p[layout.P_TRUCK_HW] == params.truck.width / 2
     assert p[layout.P_NSUB] == params.substeps == 10
-    assert p[layout.P_OBS_DS] == 1000.0  # overtaking sees 1,000 m since envs 0.2
+    assert p[layout.P_OBS_DS] == 1000.0  # overtaking sees 1,000 m
     assert p[layout.P_OBS_SETPOINT] == 1.0
     assert (
         layout.pack_params(params.replace(obs_lane_flags="front_axle"))[layout.P_OBS_SETPOINT]

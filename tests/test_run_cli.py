@@ -86,7 +86,9 @@ def test_bare_config_is_agent2_cnn_highway_with_paper_hyperparameters():
 def test_paper_run_lengths_and_run_dir(agent, net, steps, hidden):
     cfg = compose_cfg(f"agent={agent}", f"net={net}", "seed=3", "env=overtake")
     assert cfg.train.total_timesteps == steps and list(cfg.net.hidden) == hidden
-    assert cfg.env.id == "TruckOvertake-v0"
+    assert cfg.env.id is None  # derived from env.name, not written in conf/env/
+    run = OmegaConf.to_object(compose_cfg(f"agent={agent}", "env=overtake", hydra_cfg=False))
+    assert run.env.env_id == "TruckOvertake-v0"
     assert cfg.hydra.run.dir == f"outputs/overtake/{agent}-{net}/seed3"
     assert cfg.hydra.sweep.subdir == f"overtake/{agent}-{net}/seed3"
 

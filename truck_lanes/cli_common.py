@@ -386,4 +386,7 @@ def numba_cache_is_cold() -> bool:
 def announce_compile(printer: Callable[[str], None] = print) -> None:
     """Say that numba compiles the simulator before the silent first-use stall."""
     if numba_cache_is_cold():
-        printer("compiling the simulator, once, ~7 s (numba caches it for later runs)")
+        printer(
+            "compiling the simulator, once (numba caches it for later runs; how long it"
+            ' takes: docs/simulator.md, "Speed")'
+        )

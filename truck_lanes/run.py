@@ -105,6 +105,8 @@ def train(cfg: DictConfig | RunConfig, run_dir: str | Path | None = None) -> Tra
     command = None
     if hydra_cfg is not None and HydraConfig.initialized():
         command = _resume_command(out_dir)
+        # .hydra/config.yaml records the env id in use, as config_tree does for a resume.
+        OmegaConf.update(hydra_cfg, "env.id", run_cfg.env.env_id)
 
         def on_accept() -> None:
             assert hydra_cfg is not None
@@ -164,7 +166,8 @@ def config_groups(conf: Path | None) -> dict[str, list[str]]:
     """
     if conf is None or not conf.is_dir():
         return {}
-    defaults = OmegaConf.load(conf / "config.yaml").get("defaults", [])
+    primary = OmegaConf.load(conf / "config.yaml")
+    defaults = primary.get("defaults", []) if isinstance(primary, DictConfig) else []
     derived = set()
     for entry in defaults:
         if isinstance(entry, DictConfig):

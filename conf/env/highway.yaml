@@ -1,3 +1,2 @@
 # Three-lane highway (docs/simulator.md, "Scenarios").
 name: highway
-id: TruckHighway-v0

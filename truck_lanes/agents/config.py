@@ -71,13 +71,18 @@ class EnvConfig:
     name: str = "highway"
     """The scenario, "highway" or "overtake"; it decides the env, the evaluation and the run
     folder."""
-    id: str = "TruckHighway-v0"
-    """Gymnasium id of the training env; must be the scenario's own id (or a custom
-    "module:Id" env of that scenario)."""
+    id: str | None = None
+    """Gymnasium id of the training env; None (the default) is the scenario's own id
+    (``truck_lanes.ENV_IDS``); a custom "module:Id" env of that scenario may be given."""
     sim: dict[str, Any] = field(default_factory=dict)
     """Nested SimParams overrides, e.g. {idm: {T: 1.2}}; applied to training and evaluation."""
     reward: dict[str, Any] = field(default_factory=dict)
     """RewardParams overrides, e.g. {lane_change: -0.5}; applied to training."""
+
+    @property
+    def env_id(self) -> str:
+        """The gymnasium id in use: ``id``, or the scenario's own where ``id`` is None."""
+        return self.id if self.id is not None else ENV_IDS[self.name]
 
     def __post_init__(self) -> None:
         _allowed("env.name", self.name, SCENARIOS)
@@ -135,9 +140,9 @@ class TrainConfig:
     drop_last_transition: bool = True
     """The paper's replay rule: do not store the last transition of a successful episode."""
     compile_update: bool = True
-    """``torch.compile`` each whole update (CPU): the same results, faster, after 20-40 s of
-    compiling; the gain is measured in docs/training.md, "Speed". Needs a C++ compiler;
-    without one, training goes on uncompiled with a warning. See DoubleDQN."""
+    """``torch.compile`` each whole update (CPU): the same results, faster, after a compile at
+    the first update (its time and the gain: docs/training.md, "Speed"). Needs a C++
+    compiler; without one, training goes on uncompiled with a warning. See DoubleDQN."""
     precision: str = "fp32"
     """Matmul precision of the compiled update: "fp32", or "bf16" (the hidden layers'
     matmuls in bfloat16 on AMX, with float32 weights, optimizer state and loss; float32
@@ -170,7 +175,8 @@ class ReplayConfig:
     """Which replay memory: the paper's uniform one, or prioritized (docs/training.md).
 
     The PER defaults are Schaul et al.'s for proportional prioritisation (ICLR 2016,
-    https://arxiv.org/abs/1511.05952); ``conf/replay/per.yaml`` repeats them with sources.
+    https://arxiv.org/abs/1511.05952); this dataclass is their one home (``conf/replay/``
+    only chooses the replay, and ``truck_lanes.agents.per`` reads its defaults from here).
     """
 
     name: str = "uniform"

@@ -67,7 +67,7 @@ def configure_torch(threads: int = 1, flush_denormal: bool = True) -> None:
 def env_spec(cfg: RunConfig) -> EnvSpec:
     """The env of a run, as recorded in ``run.json`` and in each saved model."""
     return EnvSpec(
-        env_id=cfg.env.id,
+        env_id=cfg.env.env_id,
         scenario=cfg.env.name,
         agent=cfg.agent.name,
         sim=dict(cfg.env.sim),
@@ -272,9 +272,13 @@ CONFIG_RECORD = Path(".hydra") / "config.yaml"
 
 
 def config_tree(cfg: RunConfig) -> dict[str, Any]:
-    """``cfg`` as a plain nested dict, the form of ``.hydra/config.yaml``."""
+    """``cfg`` as a plain nested dict, the form of ``.hydra/config.yaml``.
+
+    ``env.id`` holds the id in use, also where the config leaves it to the scenario (None).
+    """
     tree = OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
     assert isinstance(tree, dict)
+    tree["env"]["id"] = cfg.env.env_id
     return tree  # type: ignore[return-value]
 
 
@@ -340,7 +344,7 @@ def write_config_record(cfg: RunConfig, run_dir: Path) -> None:
     """Write ``.hydra/config.yaml`` (for runs started without Hydra)."""
     path = run_dir / CONFIG_RECORD
     path.parent.mkdir(exist_ok=True)
-    path.write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)), encoding="utf-8")
+    path.write_text(OmegaConf.to_yaml(config_tree(cfg)), encoding="utf-8")
 
 
 def train_run(

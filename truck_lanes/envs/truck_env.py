@@ -31,8 +31,9 @@ SCENARIOS = SCENARIO_KINDS
 class RewardParams:
     """Reward terms of the paper (Sect. II-C); the terms add up (docs/environments.md)."""
 
-    progress_scale: float = 25.0
-    """Δd_max = Δt·v_max: the progress reward is Δd / Δd_max [m]."""
+    progress_scale: float | None = None
+    """Δd_max: the progress reward is Δd / Δd_max [m]; None = Δt·v_max of the sim params
+    (``decision_interval`` × ``scenario.ego_max_speed``: 25 m by default)."""
     collision: float = -10.0
     """Reward on a collision, which terminates [-]."""
     off_road: float = -10.0
@@ -44,7 +45,12 @@ class RewardParams:
 
     def __post_init__(self) -> None:
         check_types(self, "reward")
-        check_range(self.progress_scale > 0, "reward.progress_scale", "> 0", self.progress_scale)
+        check_range(
+            self.progress_scale is None or self.progress_scale > 0,
+            "reward.progress_scale",
+            "> 0, or None for Δt·v_max",
+            self.progress_scale,
+        )
 
     @classmethod
     def from_overrides(cls, reward: RewardParams | Mapping[str, Any] | None) -> RewardParams:
@@ -207,6 +213,12 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         self.render_mode = render_mode
         self.params = make_sim_params(scenario, sim)
         self.reward_params = RewardParams.from_overrides(reward)
+        scale = self.reward_params.progress_scale
+        self._progress_scale = (
+            scale
+            if scale is not None
+            else self.params.decision_interval * self.params.scenario.ego_max_speed
+        )
         self.action_names = ACTION_NAMES[agent]
         self.observation_space = observation_space()
         self.action_space = spaces.Discrete(len(self.action_names))
@@ -269,7 +281,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         rewards = {
             # Python floats: SB3's DummyVecEnv deep-copies infos every step, and numpy
             # scalars copy far slower.
-            "progress": (min(ego.distance, d_max) - d_before) / rp.progress_scale,
+            "progress": (min(ego.distance, d_max) - d_before) / self._progress_scale,
             "collision": rp.collision if ego.collided else 0.0,
             "off_road": rp.off_road if ego.off_road else 0.0,
             "near_collision": rp.near_collision if ego.near_collision else 0.0,
