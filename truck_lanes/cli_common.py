@@ -2,8 +2,10 @@
 
 Errors (docs/runs.md, "Errors"): a user error (a config typo, a bad value, a missing file, a
 run directory that refuses) prints one line ``error: ...`` naming the problem and the fix and
-exits with status 2. ``--debug`` or ``HYDRA_FULL_ERROR=1`` shows the full trace instead.
-Anything else is a bug and keeps its traceback.
+exits with status 2. What counts is decided by type (:func:`is_user_error`): a
+:class:`~truck_lanes.sim.validation.UserError`, a run directory's ``RunRefused``, and Hydra's
+and OmegaConf's composition errors. ``--debug`` or ``HYDRA_FULL_ERROR=1`` shows the full trace
+instead. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
+from truck_lanes.envs.truck_env import SCENARIOS
+from truck_lanes.sim.validation import MissingFileError, UserError, check_choice
+
+__all__ = ["MissingFileError", "UserError"]  # re-exported for the CLIs
 
 EXIT_USER_ERROR = 2
 """Exit status of a user error (as argparse uses)."""
@@ -31,17 +37,15 @@ EXIT_INTERRUPTED = 130
 """Exit status after Ctrl-C (128 + SIGINT)."""
 
 
-class UserError(Exception):
-    """An input the user can fix; the message says what and how."""
-
-
 def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
     """``reference``, ``stay``, ``random``, or a path to a trained model ``.zip``.
 
     Raises:
-        FileNotFoundError: A model path that does not exist.
-        ValueError: An unknown policy name, naming the allowed ones.
+        MissingFileError: A model path that does not exist.
+        UserError: An unknown policy name, naming the allowed ones; an empty one, a folder,
+            or a damaged model file.
     """
+    check_policy(spec)
     if is_model_path(spec):
         from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
 
@@ -51,7 +55,65 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
 
 def is_model_path(spec: str) -> bool:
     """Whether ``policy=spec`` names a model file rather than a scripted policy."""
-    return spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists())
+    return bool(spec) and spec not in SCRIPTED and (spec.endswith(".zip") or Path(spec).exists())
+
+
+def check_policy(spec: str) -> None:
+    """Fail now on a ``policy=`` that is empty, a folder, missing or a damaged model file.
+
+    Raises:
+        UserError: naming what was given and what to give instead.
+        MissingFileError: a ``.zip`` path that does not exist.
+    """
+    allowed = f"{', '.join(SCRIPTED)} or a path to a trained model (.zip)"
+    if not spec.strip():
+        raise UserError(f"policy={spec!r} is empty: choose one of {allowed}")
+    path = Path(spec)
+    if spec in SCRIPTED:
+        return
+    if path.is_dir():
+        models = sorted(p.name for p in path.glob("*.zip"))
+        held = f"it holds {', '.join(models)}" if models else "it holds no model .zip file"
+        raise UserError(f"policy={spec!r} is a folder ({held}); name a model file in it")
+    if not is_model_path(spec):
+        return  # a name: make_policy names the allowed ones
+    if not path.is_file():
+        raise MissingFileError(f"policy checkpoint not found: {spec}")
+    problem = damaged_zip(path)
+    if problem:
+        raise UserError(f"{spec} is damaged ({problem}); use another checkpoint of the run")
+
+
+def damaged_zip(path: Path) -> str | None:
+    """What is wrong with the model zip ``path``, or None when it reads whole.
+
+    Reads every member (CRC-checked) without loading the network, so that a truncated or
+    corrupted file is named once, before any note about what it records.
+    """
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+            names = set(zf.namelist())
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"not a readable zip file: {exc}"
+    if bad is not None:
+        return f"its member {bad} fails its checksum"
+    missing = [n for n in ("data", "policy.pth") if n not in names]
+    if missing:
+        return f"{' and '.join(missing)} missing: truncated, or not an SB3 model"
+    return None
+
+
+def check_env_name(env: str | None) -> None:
+    """``env=`` of evaluate and render: None (the model's, else highway) or a scenario.
+
+    Raises:
+        ParamError: another name, naming the scenarios.
+    """
+    if env is not None:
+        check_choice("env", env, SCENARIOS)
 
 
 def quiet_defaults() -> list[Any]:
@@ -86,13 +148,22 @@ def unknown_keys(cfg: DictConfig) -> Iterator[tuple[str, list[str]]]:
         for key in node.keys():
             key = str(key)
             if key not in fields:
-                yield prefix + key, [prefix + f for f in fields]
+                yield _leaf(node, key, prefix), [prefix + f for f in fields]
                 continue
             child = node._get_node(key)
             if isinstance(child, DictConfig) and not child._is_none():
                 yield from walk(child, f"{prefix}{key}.")
 
     yield from walk(cfg, "")
+
+
+def _leaf(node: DictConfig, key: str, prefix: str) -> str:
+    """The dotted key that ``+a.b=1`` appended: ``a.b``, not its first part ``a``."""
+    path, child = prefix + key, node._get_node(key)
+    while isinstance(child, DictConfig) and not child._is_none() and len(child) == 1:
+        sub = str(next(iter(child.keys())))
+        path, child = f"{path}.{sub}", child._get_node(sub)
+    return path
 
 
 def check_known_keys(cfg: DictConfig) -> None:
@@ -102,9 +173,42 @@ def check_known_keys(cfg: DictConfig) -> None:
         UserError: naming the key and its nearest valid neighbour.
     """
     for key, valid in unknown_keys(cfg):
-        close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+        head = ".".join(key.split(".")[: len(valid[0].split("."))]) if valid else key
+        close = difflib.get_close_matches(head, valid, n=1, cutoff=0.5)
         hint = f"did you mean {close[0]}?" if close else "valid keys here: " + ", ".join(valid)
         raise UserError(f"unknown key {key} (appended with +{key}=...): {hint}")
+
+
+# --------------------------------------------------------------------------- schemas
+
+
+def open_mappings(node: DictConfig) -> DictConfig:
+    """``node`` with every ``dict[str, Any]`` field open to new keys; returns ``node``.
+
+    Hydra sets the struct flag on the whole composed config, which also closes a free-form
+    mapping such as ``env.sim``: ``env.sim={idm: {T: 1.2}}`` would fail with "Key 'idm' is
+    not in struct". A flag set on the node itself wins over the inherited one, so these
+    mappings take any key while the dataclass fields around them still reject typos; the
+    keys inside are checked by the parameter dataclasses (``make_sim_params``).
+    """
+    import typing
+
+    for key in node.keys():
+        child = node._get_node(str(key))
+        if not isinstance(child, DictConfig):
+            continue
+        if typing.get_origin(child._metadata.ref_type) is dict:
+            child._set_flag("struct", False)
+        elif dataclasses.is_dataclass(OmegaConf.get_type(child)):
+            open_mappings(child)
+    return node
+
+
+def store_schema(name: str, schema: type) -> None:
+    """Register ``schema`` in Hydra's ConfigStore as ``name``, its mappings open (above)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=name, node=open_mappings(OmegaConf.structured(schema)))
 
 
 # --------------------------------------------------------------------------- help
@@ -157,28 +261,62 @@ def describe_fields(cls: type, prefix: str = "", skip: tuple[str, ...] = ()) -> 
     return lines
 
 
+def fields_help(doc: str | None, schema: type) -> str:
+    """``--help`` of a one-config CLI: its module docstring, then every field with its meaning."""
+    return (
+        (doc or "").strip()
+        + "\n\nFields (key=default  meaning):\n"
+        + "\n".join(describe_fields(schema, skip=("defaults", "hydra")))
+        + "\n\n--debug (or HYDRA_FULL_ERROR=1) shows the full trace of an error."
+    )
+
+
+def quiet_cli(
+    config_name: str, schema: type, body: Callable[[Any], object], doc: str | None
+) -> Callable[[], None]:
+    """The entry point of a CLI made of one schema and no run folder (evaluate, render).
+
+    Registers ``schema`` as ``config_name``; the returned ``main()`` parses the command line
+    with Hydra, rejects appended keys, calls ``body(cfg)`` and reports user errors on one
+    line; ``--help`` prints :func:`fields_help` of ``doc``.
+    """
+    import hydra
+
+    store_schema(config_name, schema)
+
+    @hydra.main(version_base="1.3", config_path=None, config_name=config_name)
+    def _hydra_main(cfg: DictConfig) -> None:
+        def task() -> None:
+            check_known_keys(cfg)
+            body(cfg)
+
+        report_user_errors(task)
+
+    def main() -> None:
+        cli_main(_hydra_main, lambda: fields_help(doc, schema))
+
+    return main
+
+
 # --------------------------------------------------------------------------- errors
 
 
 def is_user_error(exc: BaseException) -> bool:
-    """Whether ``exc`` is an input the user can fix (one line), not a bug (a traceback)."""
+    """Whether ``exc`` is an input the user can fix (one line), not a bug (a traceback).
+
+    By type only: a :class:`UserError` (every bad value, missing or damaged file the code
+    checks), a run directory's ``RunRefused``, or an error of Hydra's or OmegaConf's
+    composition (a typo, a wrong type). A plain ``ValueError`` or ``OSError`` is a bug.
+    """
     from hydra.errors import HydraException
 
-    return (
-        isinstance(
-            exc,
-            UserError
-            | ValueError
-            | FileNotFoundError
-            | FileExistsError
-            | PermissionError
-            | NotADirectoryError
-            | IsADirectoryError
-            | OmegaConfBaseException
-            | HydraException,
-        )
-        or type(exc).__name__ == "RunRefused"
-    )
+    user: tuple[type[BaseException], ...] = (UserError, OmegaConfBaseException, HydraException)
+    # RunRefused comes with the agents layer; when it is not loaded, nothing raised it.
+    if "truck_lanes.agents" in sys.modules:
+        from truck_lanes.agents import RunRefused
+
+        user += (RunRefused,)
+    return isinstance(exc, user)
 
 
 def one_line(exc: BaseException) -> str:
@@ -190,7 +328,8 @@ def one_line(exc: BaseException) -> str:
         seen.add(id(e))
         text = str(e).strip()
         first = text.splitlines()[0].strip() if text else type(e).__name__
-        if first and first not in parts:
+        # A cause that a message already quotes is said once.
+        if first and not any(first in p for p in parts):
             parts.append(first)
         e = e.__cause__
     msg = ": ".join(parts)
@@ -310,6 +449,7 @@ def resolve_env(
     over = plain(sim) or {}
     if not isinstance(over, dict):
         raise UserError(f"sim={over!r} must be a mapping of SimParams fields, e.g. {{dt: 0.05}}")
+    check_policy(policy)
     if not is_model_path(policy):
         return env or "highway", over
     from truck_lanes.agents.checkpoints import model_env_spec  # lazy: torch, SB3
@@ -317,7 +457,7 @@ def resolve_env(
     found = model_env_spec(Path(policy))
     if found is None:
         if not Path(policy).is_file():
-            raise FileNotFoundError(f"policy checkpoint not found: {policy}")
+            raise MissingFileError(f"policy checkpoint not found: {policy}")
         printer(
             f"note: {policy} does not record its training env (no spec in the zip, no "
             "run.json or .hydra/config.yaml beside it); using the defaults"

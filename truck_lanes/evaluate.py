@@ -15,39 +15,37 @@ spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=``
 
 Prints the paper's figures (p̂, p̃, action shares, the p̃ histogram, the reference's own p̂)
 and writes a summary CSV (one row) and an ``..._episodes.csv`` (one row per seed): named
-``out=``, else ``<out_dir>/eval_<policy>_<env>.csv`` with the model's run in the name; an
-existing file is never overwritten.
+``out=``, else ``<out_dir>/eval_<policy>_<env>.csv`` with the model's run folder in the name,
+where ``out_dir`` is ``outputs/evaluate`` (git ignores ``outputs/``); an existing file is
+never overwritten.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import pandas as pd
-from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from truck_lanes.cli_common import (
     UserError,
     announce_compile,
     build_policy,
-    check_known_keys,
+    check_env_name,
     check_writable_file,
-    cli_main,
-    describe_fields,
     is_model_path,
+    quiet_cli,
     quiet_defaults,
     quiet_hydra,
-    report_user_errors,
     resolve_env,
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
 from truck_lanes.envs.safety import SafetyLayer
-from truck_lanes.envs.truck_env import SCENARIOS
+from truck_lanes.sim.validation import check_range
 
 
 @dataclass
@@ -68,8 +66,8 @@ class EvaluateConfig:
     """Evaluation episodes."""
     seed_base: int = EVAL_SEED_BASE
     """First evaluation seed; episode i uses ``seed_base + i``."""
-    out_dir: str = "."
-    """Where the CSV files go (relative to the current folder)."""
+    out_dir: str = "outputs/evaluate"
+    """Where the CSV files go (relative to the current folder; git ignores ``outputs/``)."""
     out: str | None = None
     """The summary CSV's path (``..._episodes.csv`` goes beside it); default: a name made
     from the policy and env in ``out_dir``, never one that exists."""
@@ -80,10 +78,6 @@ class EvaluateConfig:
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
-
-
-_cs = ConfigStore.instance()
-_cs.store(name="evaluate_config", node=EvaluateConfig)
 
 
 def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path, Path]:
@@ -102,11 +96,14 @@ def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path,
                 raise UserError(f"out={cfg.out!r}: {p} exists; choose another name or delete it")
         return summary, episodes
     if is_model_path(cfg.policy):
-        model = Path(cfg.policy)
-        run = "_".join(model.resolve().parent.parts[-3:])
-        name = f"{run}_{model.stem}"
+        model = Path(cfg.policy).resolve()
+        # Up to three folders of the run (env, agent-net, seed), never the root's "/".
+        run = [p for p in model.parent.parts[-3:] if p != model.anchor]
+        name = "_".join([*run, model.stem])
     else:
         name = cfg.policy if cfg.policy != "random" else f"random-{cfg.agent or 'agent2'}"
+    # A file name, whatever the folders were called: no separator, nothing a shell quotes.
+    name = re.sub(r"[^\w.+-]+", "-", name).strip("-") or "model"
     out = Path(cfg.out_dir)
     stem, n = f"eval_{name}_{scenario}", 1
     while True:
@@ -138,10 +135,9 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     Everything that can be checked (names, the env, the output files) is checked before
     the episodes run.
     """
-    if cfg.env is not None and cfg.env not in SCENARIOS:
-        raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
-    if cfg.n_episodes < 1:
-        raise ValueError(f"n_episodes={cfg.n_episodes!r} is out of range: allowed >= 1")
+    check_env_name(cfg.env)
+    check_range(cfg.n_episodes >= 1, "n_episodes", ">= 1", cfg.n_episodes)
+    check_range(cfg.seed_base >= 0, "seed_base", ">= 0 (gymnasium's seeds)", cfg.seed_base)
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     policy = build_policy(cfg.policy, scenario, cfg.agent)
     if cfg.out is None:
@@ -192,29 +188,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     return result
 
 
-def help_text() -> str:
-    """``--help``: what the command does and every field with its meaning."""
-    doc = (__doc__ or "").strip()
-    return (
-        doc
-        + "\n\nFields (key=default  meaning):\n"
-        + "\n".join(describe_fields(EvaluateConfig, skip=("defaults", "hydra")))
-        + "\n\n--debug (or HYDRA_FULL_ERROR=1) shows the full trace of an error."
-    )
-
-
-@hydra.main(version_base="1.3", config_path=None, config_name="evaluate_config")
-def _hydra_main(cfg: DictConfig) -> None:
-    def task() -> None:
-        check_known_keys(cfg)
-        run(cfg)
-
-    report_user_errors(task)
-
-
-def main() -> None:
-    """Entry point (``truck-lanes-evaluate``): see the module docstring."""
-    cli_main(_hydra_main, help_text)
+main = quiet_cli("evaluate_config", EvaluateConfig, run, __doc__)
+"""Entry point (``truck-lanes-evaluate``): see the module docstring."""
 
 
 if __name__ == "__main__":

@@ -10,8 +10,9 @@ no log files. There is one frame per decision (the simulator advances 1 s per st
 initial state, so the default of 4 fps plays the episode at 4x real time.
 
 A model is rendered on the env it was trained on, as ``truck_lanes.evaluate`` does
-(docs/runs.md, "Evaluating a run"). ``out``, ``fps`` and ``max_steps`` are checked before
-the episode runs, and no folder is created.
+(docs/runs.md, "Evaluating a run"). ``out``, ``fps``, ``seed`` and ``max_steps`` are checked
+before the episode runs, and no folder is created; an existing ``out`` is kept unless
+``force=true``. An MP4 needs the ``video`` extra: ``pip install "truck_lanes[video]"``.
 """
 
 from __future__ import annotations
@@ -22,25 +23,22 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import hydra
 import numpy as np
-from hydra.core.config_store import ConfigStore
 
 from truck_lanes.cli_common import (
     UserError,
     announce_compile,
     build_policy,
-    check_known_keys,
+    check_env_name,
     check_writable_file,
-    cli_main,
-    describe_fields,
+    quiet_cli,
     quiet_defaults,
     quiet_hydra,
-    report_user_errors,
     resolve_env,
 )
 from truck_lanes.envs import ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
+from truck_lanes.sim.validation import check_choice, check_range
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -66,12 +64,10 @@ class RenderConfig:
     sim: dict[str, Any] = field(default_factory=dict)
     """SimParams overrides, on top of a model's training env, e.g. {idm: {T: 1.2}}."""
     force: bool = False
-    """Render even when env/sim change what the model sees (its observation)."""
+    """Overwrite an existing ``out``, and render even when env/sim change what the model
+    sees (its observation)."""
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
-
-
-ConfigStore.instance().store(name="render", node=RenderConfig)
 
 
 @dataclass(frozen=True)
@@ -111,10 +107,9 @@ def record_episode(
         The frames (``steps + 1`` of them, each ``(H, W, 3)`` uint8) and a summary.
 
     Raises:
-        ValueError: An unknown scenario.
+        ParamError: An unknown scenario.
     """
-    if scenario not in ENV_IDS:
-        raise ValueError(f"env={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
+    check_choice("env", scenario, SCENARIOS)
     kwargs: dict[str, Any] = {"sim": sim} if sim else {}
     env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array", **kwargs)
     try:
@@ -144,19 +139,19 @@ def check_out(out: str | Path) -> Path:
     """``out`` as a path, once it is known that :func:`write_video` can write it.
 
     Raises:
-        ValueError: A suffix other than ``.gif`` or ``.mp4``.
-        ImportError: An MP4 without the ``imageio-ffmpeg`` package.
+        ParamError: A suffix other than ``.gif`` or ``.mp4``.
+        UserError: An MP4 without the ``video`` extra (the imageio-ffmpeg package).
     """
     path = Path(out)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
-        raise ValueError(
+        raise UserError(
             f"out={str(out)!r} has an unsupported suffix: use one of {', '.join(VIDEO_SUFFIXES)}"
         )
     if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise ImportError(
-            "writing .mp4 needs the imageio-ffmpeg package: "
-            "pip install imageio-ffmpeg, or write a .gif instead"
+        raise UserError(
+            f"out={str(out)!r}: writing .mp4 needs the video extra (imageio-ffmpeg): "
+            'pip install "truck_lanes[video]", or write a .gif instead'
         )
     return path
 
@@ -165,8 +160,8 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
     """Write ``frames`` to ``out``, a GIF (Pillow) or an MP4 (imageio-ffmpeg), by suffix.
 
     Raises:
-        ValueError: Another suffix, or no frames.
-        ImportError: An MP4 without the ``imageio-ffmpeg`` package.
+        UserError: Another suffix, or an MP4 without the ``video`` extra.
+        ValueError: No frames.
     """
     path = check_out(out)
     if not frames:
@@ -189,28 +184,36 @@ def write_video(frames: list[np.ndarray], out: str | Path, fps: int) -> Path:
 
 
 def check_fps(fps: int) -> None:
-    """Raises ValueError unless ``fps >= 1``."""
-    if not isinstance(fps, int) or fps < 1:
-        raise ValueError(f"fps={fps!r} is out of range: allowed an integer >= 1")
+    """Raises ParamError unless ``fps`` is an integer ``>= 1``."""
+    check_range(isinstance(fps, int) and fps >= 1, "fps", "an integer >= 1", fps)
 
 
 def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     """Build the policy named in ``cfg``, record one episode and write it to ``cfg.out``.
 
-    ``env``, ``out``, ``fps`` and ``max_steps`` are checked before the episode runs.
+    ``env``, ``out``, ``fps``, ``seed`` and ``max_steps`` are checked before the episode runs.
 
     Returns:
         The written file and the episode's summary.
+
+    Raises:
+        UserError: a bad value, or an existing ``out`` without ``force``.
     """
-    if cfg.env is not None and cfg.env not in SCENARIOS:
-        raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
-    check_writable_file(check_out(cfg.out), "out")  # no folder is created for the user
-    check_fps(cfg.fps)
-    if cfg.max_steps is not None and cfg.max_steps < 1:
+    check_env_name(cfg.env)
+    out = check_out(cfg.out)
+    check_writable_file(out, "out")  # no folder is created for the user
+    if out.exists() and not cfg.force:
         raise UserError(
-            f"max_steps={cfg.max_steps!r} is out of range: allowed >= 1, or null for the whole "
-            "episode"
+            f"out={cfg.out!r} exists; choose another name, delete it, or pass force=true"
         )
+    check_fps(cfg.fps)
+    check_range(cfg.seed >= 0, "seed", ">= 0 (gymnasium's seeds)", cfg.seed)
+    check_range(
+        cfg.max_steps is None or cfg.max_steps >= 1,
+        "max_steps",
+        ">= 1, or null for the whole episode",
+        cfg.max_steps,
+    )
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     policy = build_policy(cfg.policy, scenario, cfg.agent, seed=cfg.seed)
     announce_compile()
@@ -220,33 +223,17 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     return write_video(frames, cfg.out, cfg.fps), summary
 
 
-def help_text() -> str:
-    """``--help``: what the command does and every field with its meaning."""
-    return (
-        (__doc__ or "").strip()
-        + "\n\nFields (key=default  meaning):\n"
-        + "\n".join(describe_fields(RenderConfig, skip=("defaults", "hydra")))
-        + "\n\n--debug (or HYDRA_FULL_ERROR=1) shows the full trace of an error."
+def _main(cfg: RenderConfig) -> None:
+    path, s = render(cfg)
+    print(
+        f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} "
+        f"steps, distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
+        f"collision {s.collision}" + (", off road" if s.off_road else "")
     )
 
 
-@hydra.main(version_base="1.3", config_path=None, config_name="render")
-def _hydra_main(cfg: RenderConfig) -> None:
-    def task() -> None:
-        check_known_keys(cfg)  # type: ignore[arg-type]
-        path, s = render(cfg)
-        print(
-            f"wrote {path.resolve()} ({s.steps + 1} frames at {cfg.fps} fps): {s.steps} "
-            f"steps, distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
-            f"collision {s.collision}" + (", off road" if s.off_road else "")
-        )
-
-    report_user_errors(task)
-
-
-def main() -> None:
-    """Entry point (``truck-lanes-render``): see the module docstring."""
-    cli_main(_hydra_main, help_text)
+main = quiet_cli("render", RenderConfig, _main, __doc__)
+"""Entry point (``truck-lanes-render``): see the module docstring."""
 
 
 if __name__ == "__main__":

@@ -21,10 +21,10 @@ from __future__ import annotations
 import importlib.util
 import logging
 import shlex
+import time
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
@@ -37,6 +37,7 @@ from truck_lanes.cli_common import (
     cli_main,
     describe_fields,
     report_user_errors,
+    store_schema,
 )
 
 log = logging.getLogger("truck_lanes.run")
@@ -58,8 +59,7 @@ def _config_path() -> str:
 
 CONFIG_PATH = _config_path()
 
-cs = ConfigStore.instance()
-cs.store(name="run_schema", node=RunConfig)
+store_schema("run_schema", RunConfig)
 
 
 def _write_hydra_files(cfg: DictConfig, out_dir: Path) -> None:
@@ -160,16 +160,45 @@ def _conf_dir() -> Path | None:
     return Path(CONFIG_PATH)
 
 
+_STARTED_NS = [time.time_ns()]
+"""When :func:`main` started: a folder changed since then was made by this command."""
+_CLOCK_SLACK_NS = 50_000_000
+"""File times come from the kernel's coarse clock, a few ms behind ``time.time_ns``."""
+
+
+def remove_new_empty_dirs(folder: Path, since_ns: int) -> None:
+    """Remove ``folder`` and its parents while each is empty and was made since ``since_ns``.
+
+    Hydra creates the run directory before the config is checked; a run refused at start
+    leaves nothing behind. A folder that holds anything, or that is older, stays.
+    """
+    cwd = Path.cwd().resolve()
+    folder = folder.resolve()
+    while folder != cwd and folder.parent != folder and folder.is_dir():
+        try:
+            if any(folder.iterdir()) or folder.stat().st_ctime_ns < since_ns - _CLOCK_SLACK_NS:
+                return
+            folder.rmdir()
+        except OSError:
+            return
+        folder = folder.parent
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_main(cfg: DictConfig) -> float | None:
     if HydraConfig.get().mode == RunMode.MULTIRUN:
         return train(cfg).last_performance_index  # Hydra reports a failed job itself
-    result: TrainSummary = report_user_errors(lambda: train(cfg))
+    try:
+        result: TrainSummary = report_user_errors(lambda: train(cfg))
+    except BaseException:
+        remove_new_empty_dirs(Path(HydraConfig.get().runtime.output_dir), _STARTED_NS[0])
+        raise
     return result.last_performance_index
 
 
 def main() -> None:
     """Entry point (``truck-lanes-run``); returns through Hydra (see the module docstring)."""
+    _STARTED_NS[0] = time.time_ns()
     cli_main(_hydra_main, help_text)
 
 

@@ -5,6 +5,7 @@ Layer: imports ``truck_lanes.envs`` and ``truck_lanes.sim`` at most, never Hydra
 
 from truck_lanes.agents.buffers import PaperReplayBuffer
 from truck_lanes.agents.callbacks import PaperEvalCallback, ProgressCallback
+from truck_lanes.agents.checkpoints import RunRefused
 from truck_lanes.agents.dqn import DoubleDQN
 from truck_lanes.agents.networks import VehicleConvExtractor, net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
@@ -16,6 +17,7 @@ __all__ = [
     "PaperReplayBuffer",
     "PrioritizedReplayBuffer",
     "ProgressCallback",
+    "RunRefused",
     "SB3Policy",
     "VehicleConvExtractor",
     "load_policy",

@@ -15,19 +15,19 @@ from typing import Any
 
 from truck_lanes import ENV_IDS
 from truck_lanes.envs import AGENTS, SCENARIOS
+from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
 NETS = ("fcnn", "cnn")
 REPLAYS = ("uniform", "per")
 
 
-def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name}={value!r} is not allowed: choose one of {list(allowed)}")
-
-
 def _positive(name: str, value: float, *, zero_ok: bool = False) -> None:
-    if value < 0 or (value == 0 and not zero_ok):
-        raise ValueError(f"{name}={value!r} must be {'>= 0' if zero_ok else '> 0'}")
+    bound = ">= 0" if zero_ok else "> 0"
+    check_range(value > 0 or (zero_ok and value == 0), name, bound, value)
+
+
+def _unit(name: str, value: float) -> None:
+    check_range(0.0 <= value <= 1.0, name, "[0, 1]", value)
 
 
 @dataclass
@@ -38,7 +38,7 @@ class AgentConfig:
     """"agent1" (lane changes, IDM speed; 3 actions) or "agent2" (lane and speed; 6)."""
 
     def __post_init__(self) -> None:
-        _allowed("agent.name", self.name, AGENTS)
+        check_choice("agent.name", self.name, AGENTS)
 
 
 @dataclass
@@ -56,10 +56,14 @@ class NetConfig:
     """How the CNN's convolutions are computed: "linear" (fast) or "conv1d"; same function."""
 
     def __post_init__(self) -> None:
-        _allowed("net.name", self.name, NETS)
-        _allowed("net.conv_impl", self.conv_impl, ("linear", "conv1d"))
-        if len(self.n_filters) != 2:
-            raise ValueError(f"net.n_filters={self.n_filters!r} must have 2 entries")
+        check_choice("net.name", self.name, NETS)
+        check_choice("net.conv_impl", self.conv_impl, ("linear", "conv1d"))
+        check_range(
+            len(self.n_filters) == 2,
+            "net.n_filters",
+            "2 entries [n_conv1, n_conv2]",
+            self.n_filters,
+        )
         for i, h in enumerate([*(self.hidden or []), *self.n_filters]):
             _positive(f"net layer size #{i}", h)
 
@@ -80,10 +84,10 @@ class EnvConfig:
     """RewardParams overrides, e.g. {lane_change: -0.5}; applied to training."""
 
     def __post_init__(self) -> None:
-        _allowed("env.name", self.name, SCENARIOS)
+        check_choice("env.name", self.name, SCENARIOS)
         for scenario, env_id in ENV_IDS.items():
             if self.id == env_id and scenario != self.name:
-                raise ValueError(
+                raise ParamError(
                     f"env.name={self.name!r} contradicts env.id={self.id!r} (the {scenario} "
                     f"env): choose the scenario with env={self.name}, which sets both"
                 )
@@ -144,7 +148,7 @@ class TrainConfig:
     with a warning on a CPU without AMX). See docs/training.md, "Speed"."""
 
     def __post_init__(self) -> None:
-        _allowed("train.precision", self.precision, ("fp32", "bf16"))
+        check_choice("train.precision", self.precision, ("fp32", "bf16"))
         for name in (
             "total_timesteps",
             "learning_rate",
@@ -158,11 +162,16 @@ class TrainConfig:
         for name in ("learning_starts", "gradient_steps", "rmsprop_eps"):
             _positive(f"train.{name}", getattr(self, name), zero_ok=True)
         for name in ("gamma", "rmsprop_alpha", "exploration_initial_eps", "exploration_final_eps"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"train.{name}={v!r} must be in [0, 1]")
+            _unit(f"train.{name}", getattr(self, name))
         if self.max_grad_norm is not None:
             _positive("train.max_grad_norm", self.max_grad_norm)
+        # A mini-batch is drawn from the memory: a smaller memory cannot hold one.
+        check_range(
+            self.buffer_size >= self.batch_size,
+            "train.buffer_size",
+            f">= train.batch_size ({self.batch_size})",
+            self.buffer_size,
+        )
 
 
 @dataclass
@@ -187,11 +196,9 @@ class ReplayConfig:
     1e-6 as in OpenAI Baselines' DQN)."""
 
     def __post_init__(self) -> None:
-        _allowed("replay.name", self.name, REPLAYS)
-        if not 0.0 < self.alpha <= 1.0:
-            raise ValueError(f"replay.alpha={self.alpha!r} must be in (0, 1]")
-        if not 0.0 <= self.beta0 <= 1.0:
-            raise ValueError(f"replay.beta0={self.beta0!r} must be in [0, 1]")
+        check_choice("replay.name", self.name, REPLAYS)
+        check_range(0.0 < self.alpha <= 1.0, "replay.alpha", "(0, 1]", self.alpha)
+        _unit("replay.beta0", self.beta0)
         _positive("replay.beta_steps", self.beta_steps)
         _positive("replay.eps", self.eps)
 
@@ -213,6 +220,9 @@ class EvalConfig:
     def __post_init__(self) -> None:
         _positive("eval.freq", self.freq)
         _positive("eval.n_episodes", self.n_episodes)
+        # Checked now, not at the first evaluation after hours of training.
+        if self.seed_base is not None:
+            _positive("eval.seed_base", self.seed_base, zero_ok=True)
 
 
 @dataclass
@@ -249,5 +259,4 @@ class RunConfig:
     def __post_init__(self) -> None:
         _positive("torch_threads", self.torch_threads)
         _positive("progress_interval_s", self.progress_interval_s)
-        if self.seed < 0:
-            raise ValueError(f"seed={self.seed} must be >= 0")
+        _positive("seed", self.seed, zero_ok=True)

@@ -31,6 +31,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from truck_lanes.agents.networks import N_EGO, N_VEHICLE_FEATURES, VehicleConvExtractor
+from truck_lanes.sim.validation import check_choice
 
 log = logging.getLogger(__name__)
 
@@ -92,10 +93,7 @@ def resolve_precision(precision: str) -> th.dtype | None:
     Raises:
         ValueError: for a precision other than "fp32" or "bf16".
     """
-    if precision not in PRECISIONS:
-        raise ValueError(
-            f"precision={precision!r} is not allowed: choose one of {list(PRECISIONS)}"
-        )
+    check_choice("precision", precision, PRECISIONS)
     if precision == "fp32":
         return None
     if not _amx_available():

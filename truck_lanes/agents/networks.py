@@ -22,6 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from truck_lanes.sim import OBS_EGO, OBS_PER_VEHICLE
+from truck_lanes.sim.validation import check_choice
 
 N_EGO = OBS_EGO
 """Ego inputs s1..s3 at the start of the observation (the simulator's layout)."""
@@ -68,8 +69,7 @@ class VehicleConvExtractor(BaseFeaturesExtractor):
             raise ValueError(
                 f"observation of length {obs_dim} is not 3 ego inputs plus 3 per vehicle"
             )
-        if impl not in ("linear", "conv1d"):
-            raise ValueError(f"impl={impl!r}: allowed 'linear' or 'conv1d'")
+        check_choice("impl", impl, ("linear", "conv1d"))
         super().__init__(observation_space, features_dim=n_filters2 + N_EGO)
         self.n_vehicles = n_vehicle_inputs // N_VEHICLE_FEATURES
         self.impl: ConvImpl = impl
@@ -141,4 +141,5 @@ def net_policy_kwargs(
                 "impl": impl,
             },
         }
-    raise ValueError(f"net={net!r}: allowed 'fcnn' or 'cnn'")
+    check_choice("net", net, ("fcnn", "cnn"))
+    raise AssertionError("unreachable: both nets are built above")

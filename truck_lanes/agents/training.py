@@ -51,6 +51,7 @@ from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
 from truck_lanes.agents.networks import net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
 from truck_lanes.agents.vec_env import wrap_single_env
+from truck_lanes.sim.validation import UserError
 
 log = logging.getLogger(__name__)
 
@@ -230,12 +231,12 @@ def check_device(device: str) -> None:
     """Fail on a torch device that this torch cannot use, instead of training elsewhere.
 
     Raises:
-        ValueError: naming the device, why, and the fix.
+        UserError: naming the device, why, and the fix.
     """
     try:
         dev = th.device(device) if device != "auto" else th.device("cpu")
     except RuntimeError as exc:
-        raise ValueError(
+        raise UserError(
             f"device={device!r} is no torch device ({exc}): use cpu, cuda or cuda:<n>"
         ) from None
     if dev.type == "cuda" and not th.cuda.is_available():
@@ -244,9 +245,9 @@ def check_device(device: str) -> None:
             if th.version.cuda is None
             else "no CUDA GPU is visible"
         )
-        raise ValueError(f"device={device!r} cannot be used: {why}; use device=cpu")
+        raise UserError(f"device={device!r} cannot be used: {why}; use device=cpu")
     if dev.type == "cuda" and dev.index is not None and dev.index >= th.cuda.device_count():
-        raise ValueError(
+        raise UserError(
             f"device={device!r} cannot be used: only {th.cuda.device_count()} GPU(s) visible"
         )
 

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from truck_lanes.sim import BatchedSim
+from truck_lanes.sim.validation import check_choice
 
 AGENTS = ("agent1", "agent2")
 
@@ -32,7 +33,7 @@ def action_table(agent: str) -> ActionTable:
     """The commands of each action of ``agent``.
 
     Raises:
-        ValueError: an unknown agent, naming the allowed ones.
+        ParamError: an unknown agent, naming the allowed ones.
     """
     if agent == "agent1":
         return ActionTable(np.array([0, 1, -1]), np.zeros(3), np.ones(3, dtype=bool))
@@ -42,7 +43,20 @@ def action_table(agent: str) -> ActionTable:
             np.array([0.0, -2.0, -9.0, 2.0, 0.0, 0.0]),
             np.zeros(6, dtype=bool),
         )
-    raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
+    check_choice("agent", agent, AGENTS)
+    raise AssertionError("unreachable: every agent of AGENTS has a table above")
+
+
+def action_index(action: object) -> int:
+    """``action`` as an index if it is an integer (a Python or numpy one), else -1.
+
+    A bool or a float is no action even where it equals one (``True == 1``, ``1.0 == 1``).
+    """
+    if isinstance(action, np.ndarray) and action.shape == ():
+        action = action[()]
+    if isinstance(action, int | np.integer) and not isinstance(action, bool):
+        return int(action)
+    return -1
 
 
 def decide(

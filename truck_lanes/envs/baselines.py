@@ -24,6 +24,7 @@ from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, E_OFF, E_SET, V_V
 from truck_lanes.sim.rollout import rollout
 from truck_lanes.sim.shield import Q_COLS, Q_HORIZON, Q_ONCOMING_LANE, Q_RANGE, Q_RETURN_GAP
+from truck_lanes.sim.validation import check_choice
 
 KEEP, BRAKE2, BRAKE9, ACCEL2, LEFT, RIGHT = range(6)
 STAY, A1_LEFT, A1_RIGHT = range(3)
@@ -32,8 +33,7 @@ PASSED = 20.0
 
 
 def _check_agent(agent: str) -> None:
-    if agent not in AGENTS:
-        raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
+    check_choice("agent", agent, AGENTS)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.params import SimParams
+from truck_lanes.sim.validation import check_range
 
 EVAL_SEED_BASE = 1_000_000_000
 """Evaluation episode i has seed ``EVAL_SEED_BASE + i``; training runs use small seeds."""
@@ -206,10 +207,11 @@ def evaluate(
     """Evaluate ``policy`` greedily on the fixed seeds ``seed_base + range(n_episodes)``.
 
     Raises:
-        ValueError: ``n_episodes < 1``, or an unknown scenario or sim field.
+        ParamError: ``n_episodes < 1``, ``seed_base < 0``, or an unknown scenario or sim
+            field.
     """
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes={n_episodes!r} is out of range: allowed >= 1")
+    check_range(n_episodes >= 1, "n_episodes", ">= 1", n_episodes)
+    check_range(seed_base >= 0, "seed_base", ">= 0 (gymnasium's seeds)", seed_base)
     params = make_sim_params(scenario, sim)
     t0 = time.perf_counter()
     ref = reference_episodes(params, seed_base, n_episodes)

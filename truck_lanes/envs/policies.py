@@ -14,6 +14,7 @@ import numpy as np
 
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS
 from truck_lanes.sim.core import BatchedSim
+from truck_lanes.sim.validation import ParamError, check_choice
 
 SCRIPTED = ("reference", "stay", "random")
 
@@ -74,8 +75,7 @@ class RandomPolicy:
     """
 
     def __init__(self, agent: str = "agent2", seed: int = 0) -> None:
-        if agent not in AGENTS:
-            raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
+        check_choice("agent", agent, AGENTS)
         self.agent = agent
         self.name = f"random-{agent}"
         self._n = len(ACTION_NAMES[agent])
@@ -97,7 +97,7 @@ def make_policy(
     """A scripted policy by name: ``reference``, ``stay`` or ``random``.
 
     Raises:
-        ValueError: an unknown name, naming the allowed ones.
+        ParamError: an unknown name, naming the allowed ones.
     """
     if name == "reference":
         return reference_for(scenario)
@@ -105,7 +105,7 @@ def make_policy(
         return StayPolicy()
     if name == "random":
         return RandomPolicy(agent or "agent2", seed)
-    raise ValueError(
+    raise ParamError(
         f"policy={name!r} is not allowed: choose one of {', '.join(SCRIPTED)} "
         "or a path to a trained model (.zip)"
     )

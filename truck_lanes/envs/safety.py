@@ -24,7 +24,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from truck_lanes.envs.actions import ACTION_NAMES, ActionTable, action_table
+from truck_lanes.envs.actions import ACTION_NAMES, ActionTable, action_index, action_table
 from truck_lanes.envs.policies import Policy
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.shield import (
@@ -45,6 +45,7 @@ from truck_lanes.sim.shield import (
     check_headway,
     check_lane_changes,
 )
+from truck_lanes.sim.validation import check_range
 
 INTERVENTIONS = ("off_road", "lane_gap", "oncoming", "headway")
 """Kinds of intervention, in the order of the verdict codes of :mod:`truck_lanes.sim.shield`."""
@@ -85,8 +86,7 @@ class SafetyParams:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if value is not None and not value >= 0:
-                raise ValueError(f"safety.{f.name}={value!r} is out of range: allowed >= 0")
+            check_range(value is None or value >= 0, f"safety.{f.name}", ">= 0", value)
 
     def pack(self, sim: BatchedSim) -> np.ndarray:
         """The thresholds as the float64 vector that the compiled checks read."""
@@ -235,7 +235,7 @@ class SafetyWrapper(gym.Wrapper[np.ndarray, np.int64, np.ndarray, np.int64]):
     ) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Check ``action``, then step the env with the action the layer lets through."""
         n = len(ACTION_NAMES[self.agent])
-        if not (int(action) == action and 0 <= int(action) < n):
+        if not 0 <= action_index(action) < n:
             # Let the env raise its own error, naming the allowed actions.
             return self.env.step(action)  # type: ignore[arg-type]
         sim = self.env.unwrapped.sim  # type: ignore[attr-defined]

@@ -11,17 +11,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide
+from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_index, action_table, decide
 from truck_lanes.sim import OBS_SIZE, SCENARIO_KINDS, BatchedSim, EgoStatus, obs_bounds
 from truck_lanes.sim.params import (
-    ParamError,
-    ParamTypeError,
     SimParams,
-    check_range,
     check_types,
     highway_scenario,
     overtake_scenario,
 )
+from truck_lanes.sim.validation import ParamError, ParamTypeError, check_choice, check_range
 
 SCENARIOS = SCENARIO_KINDS
 """The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``."""
@@ -45,6 +43,10 @@ class RewardParams:
     def __post_init__(self) -> None:
         check_types(self, "reward")
         check_range(self.progress_scale > 0, "reward.progress_scale", "> 0", self.progress_scale)
+        # The terms are penalties: a positive one would reward crashing or weaving.
+        for name in ("collision", "off_road", "near_collision", "lane_change"):
+            value = getattr(self, name)
+            check_range(value <= 0, f"reward.{name}", "<= 0 (a penalty)", value)
 
     @classmethod
     def from_overrides(cls, reward: RewardParams | Mapping[str, Any] | None) -> RewardParams:
@@ -75,19 +77,16 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
     """The simulation parameters of ``scenario``, with optional nested overrides.
 
     Raises:
-        ValueError: an unknown scenario or override field, naming the allowed values.
+        ParamError: an unknown scenario or override field, naming the allowed values.
     """
-    if scenario not in SCENARIOS:
-        raise ValueError(
-            f"scenario={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}"
-        )
+    check_choice("scenario", scenario, SCENARIOS)
     if sim is not None and not isinstance(sim, SimParams | Mapping):
         raise ParamTypeError(
             f"sim={sim!r} must be a SimParams or a mapping of its fields, e.g. {{idm: {{T: 1.2}}}}"
         )
     if isinstance(sim, SimParams):
         if sim.scenario.kind != scenario:
-            raise ValueError(
+            raise ParamError(
                 f"sim.scenario.kind={sim.scenario.kind!r} does not match scenario={scenario!r}"
             )
         return sim
@@ -195,13 +194,8 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         sim: SimParams | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
     ) -> None:
-        if agent not in AGENTS:
-            raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode={render_mode!r} is not allowed: choose None or one "
-                f"of {', '.join(self.metadata['render_modes'])}"
-            )
+        check_choice("agent", agent, AGENTS)
+        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.scenario = scenario
         self.agent = agent
         self.render_mode = render_mode
@@ -245,13 +239,9 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
             raise RuntimeError(
                 "step() called before reset() or after the episode ended; call reset() first"
             )
-        try:
-            a = int(action)
-            valid = a == action and 0 <= a < len(self.action_names)
-        except (TypeError, ValueError):
-            valid = False
-        if not valid:
-            raise ValueError(
+        a = action_index(action)
+        if not 0 <= a < len(self.action_names):
+            raise ParamError(
                 f"action={action!r} is not in the action space "
                 f"Discrete({len(self.action_names)})"
                 f" of {self.agent}: allowed "

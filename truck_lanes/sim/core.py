@@ -97,6 +97,7 @@ from truck_lanes.sim.mobil import mobil_decide
 from truck_lanes.sim.params import SimParams
 from truck_lanes.sim.scenario import Scenario, generate
 from truck_lanes.sim.trajectory import n_segments, trajectory_speed
+from truck_lanes.sim.validation import check_range
 
 
 @njit(cache=True, inline="always")
@@ -461,8 +462,7 @@ class BatchedSim:
     """
 
     def __init__(self, params: SimParams, batch_size: int = 1) -> None:
-        if batch_size < 1:
-            raise ValueError(f"batch_size={batch_size!r} is out of range: allowed >= 1")
+        check_range(batch_size >= 1, "batch_size", ">= 1", batch_size)
         ensure_fresh_cache()
         self.params = params
         self.batch_size = batch_size
@@ -611,8 +611,7 @@ class BatchedSim:
 
     def vehicle(self, row: int, slot: int) -> VehicleStatus:
         """Surrounding car ``slot`` (1 .. n_slots - 1) of ``row``."""
-        if not 1 <= slot < self.n_slots:
-            raise ValueError(f"slot={slot!r} is out of range: allowed 1..{self.n_slots - 1}")
+        check_range(1 <= slot < self.n_slots, "slot", f"1..{self.n_slots - 1}", slot)
         v = self.veh[row, slot]
         return VehicleStatus(
             x=float(v[V_X]),

@@ -15,25 +15,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from truck_lanes.sim.validation import ParamError, ParamTypeError, check_range
+
 T = TypeVar("T")
-
-
-class ParamError(ValueError):
-    """A parameter out of its range; the message names the field and the allowed values."""
-
-
-class ParamTypeError(ParamError, TypeError):
-    """A parameter of the wrong type; the message names the field and the type."""
-
-
-def _check(cond: bool, name: str, allowed: str, value: Any) -> None:
-    if not cond:
-        raise ParamError(f"{name}={value!r} is out of range: allowed {allowed}")
-
-
-def check_range(cond: bool, name: str, allowed: str, value: Any) -> None:
-    """Raise :class:`ParamError` naming ``name``, ``value`` and ``allowed`` unless ``cond``."""
-    _check(cond, name, allowed, value)
 
 
 def _is_number(v: Any) -> bool:
@@ -46,8 +30,7 @@ def _check_value(name: str, value: Any, hint: Any) -> None:
     if hint is float:
         if not _is_number(value):
             raise ParamTypeError(f"{name}={value!r} must be a number, not {type(value).__name__}")
-        if not math.isfinite(value):
-            raise ParamError(f"{name}={value!r} is out of range: allowed a finite number")
+        check_range(math.isfinite(value), name, "a finite number", value)
     elif hint is int:
         if not isinstance(value, int | np.integer) or isinstance(value, bool):
             raise ParamTypeError(f"{name}={value!r} must be an integer, not {type(value).__name__}")
@@ -102,12 +85,12 @@ class IDMParams:
 
     def __post_init__(self) -> None:
         check_types(self, "idm")
-        _check(self.d0 >= 0, "idm.d0", ">= 0", self.d0)
-        _check(self.T >= 0, "idm.T", ">= 0", self.T)
-        _check(self.a > 0, "idm.a", "> 0", self.a)
-        _check(self.b > 0, "idm.b", "> 0", self.b)
-        _check(self.delta > 0, "idm.delta", "> 0", self.delta)
-        _check(self.a_min < 0, "idm.a_min", "< 0", self.a_min)
+        check_range(self.d0 >= 0, "idm.d0", ">= 0", self.d0)
+        check_range(self.T >= 0, "idm.T", ">= 0", self.T)
+        check_range(self.a > 0, "idm.a", "> 0", self.a)
+        check_range(self.b > 0, "idm.b", "> 0", self.b)
+        check_range(self.delta > 0, "idm.delta", "> 0", self.delta)
+        check_range(self.a_min < 0, "idm.a_min", "< 0", self.a_min)
 
 
 @dataclass(frozen=True)
@@ -123,8 +106,8 @@ class MOBILParams:
 
     def __post_init__(self) -> None:
         check_types(self, "mobil")
-        _check(self.politeness >= 0, "mobil.politeness", ">= 0", self.politeness)
-        _check(self.b_safe > 0, "mobil.b_safe", "> 0", self.b_safe)
+        check_range(self.politeness >= 0, "mobil.politeness", ">= 0", self.politeness)
+        check_range(self.b_safe > 0, "mobil.b_safe", "> 0", self.b_safe)
 
 
 @dataclass(frozen=True)
@@ -153,11 +136,11 @@ class BodyParams:
     def __post_init__(self) -> None:
         check_types(self, "body")
         for name in ("wheelbase", "width"):
-            _check(getattr(self, name) > 0, f"body.{name}", "> 0", getattr(self, name))
+            check_range(getattr(self, name) > 0, f"body.{name}", "> 0", getattr(self, name))
         for name in ("front_overhang", "rear_overhang", "trailer_wheelbase"):
-            _check(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
+            check_range(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
         for name in ("trailer_front", "trailer_rear"):
-            _check(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
+            check_range(getattr(self, name) >= 0, f"body.{name}", ">= 0", getattr(self, name))
 
     @property
     def has_trailer(self) -> bool:
@@ -237,19 +220,21 @@ class LateralParams:
     def __post_init__(self) -> None:
         check_types(self, "lateral")
         for name in ("k_far", "k_near", "k_int_ref", "far_min"):
-            _check(getattr(self, name) >= 0, f"lateral.{name}", ">= 0", getattr(self, name))
+            check_range(getattr(self, name) >= 0, f"lateral.{name}", ">= 0", getattr(self, name))
         for name in ("v_ref", "v_sched_min", "done_lateral_error", "done_heading_error"):
-            _check(getattr(self, name) > 0, f"lateral.{name}", "> 0", getattr(self, name))
-        _check(
+            check_range(getattr(self, name) > 0, f"lateral.{name}", "> 0", getattr(self, name))
+        check_range(
             -4.0 <= self.k_int_exponent <= 4.0,
             "lateral.k_int_exponent",
             "[-4, 4]",
             self.k_int_exponent,
         )
-        _check(self.near_distance > 0, "lateral.near_distance", "> 0", self.near_distance)
-        _check(self.far_time > 0, "lateral.far_time", "> 0", self.far_time)
-        _check(0 < self.max_steer < math.pi / 2, "lateral.max_steer", "(0, π/2)", self.max_steer)
-        _check(self.max_steer_rate > 0, "lateral.max_steer_rate", "> 0", self.max_steer_rate)
+        check_range(self.near_distance > 0, "lateral.near_distance", "> 0", self.near_distance)
+        check_range(self.far_time > 0, "lateral.far_time", "> 0", self.far_time)
+        check_range(
+            0 < self.max_steer < math.pi / 2, "lateral.max_steer", "(0, π/2)", self.max_steer
+        )
+        check_range(self.max_steer_rate > 0, "lateral.max_steer_rate", "> 0", self.max_steer_rate)
 
 
 @dataclass(frozen=True)
@@ -272,9 +257,11 @@ class TrafficParams:
         check_types(self, "traffic")
         for name in ("slow_range", "fast_range", "segment_range"):
             lo, hi = getattr(self, name)
-            _check(0 <= lo <= hi, f"traffic.{name}", "0 <= low <= high", (lo, hi))
-        _check(self.segment_range[0] > 0, "traffic.segment_range", "low > 0", self.segment_range)
-        _check(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
+            check_range(0 <= lo <= hi, f"traffic.{name}", "0 <= low <= high", (lo, hi))
+        check_range(
+            self.segment_range[0] > 0, "traffic.segment_range", "low > 0", self.segment_range
+        )
+        check_range(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
 
 
 SCENARIO_KINDS = ("highway", "overtake")
@@ -322,43 +309,45 @@ class ScenarioParams:
 
     def __post_init__(self) -> None:
         check_types(self, "scenario")
-        _check(
+        check_range(
             self.kind in SCENARIO_KINDS,
             "scenario.kind",
             " | ".join(repr(k) for k in SCENARIO_KINDS),
             self.kind,
         )
-        _check(1 <= self.n_lanes <= 8, "scenario.n_lanes", "1..8", self.n_lanes)
+        check_range(1 <= self.n_lanes <= 8, "scenario.n_lanes", "1..8", self.n_lanes)
         for name in ("lane_width", "window", "reject_decel", "ego_max_speed"):
-            _check(getattr(self, name) > 0, f"scenario.{name}", "> 0", getattr(self, name))
+            check_range(getattr(self, name) > 0, f"scenario.{name}", "> 0", getattr(self, name))
         for name in ("min_gap", "lead_gap"):
-            _check(getattr(self, name) >= 0, f"scenario.{name}", ">= 0", getattr(self, name))
+            check_range(getattr(self, name) >= 0, f"scenario.{name}", ">= 0", getattr(self, name))
         lo, hi = self.oncoming_range
-        _check(0 <= lo <= hi, "scenario.oncoming_range", "0 <= low <= high", (lo, hi))
-        _check(self.max_rejections >= 1, "scenario.max_rejections", ">= 1", self.max_rejections)
-        _check(
+        check_range(0 <= lo <= hi, "scenario.oncoming_range", "0 <= low <= high", (lo, hi))
+        check_range(
+            self.max_rejections >= 1, "scenario.max_rejections", ">= 1", self.max_rejections
+        )
+        check_range(
             0 <= self.ego_lane < self.n_lanes,
             "scenario.ego_lane",
             f"0..{self.n_lanes - 1}",
             self.ego_lane,
         )
-        _check(
+        check_range(
             1 <= self.n_cars <= 8,
             "scenario.n_cars",
             "1..8 (the observation has 8 slots)",
             self.n_cars,
         )
-        _check(self.d_max > 0, "scenario.d_max", "> 0", self.d_max)
-        _check(self.max_duration > 0, "scenario.max_duration", "> 0", self.max_duration)
-        _check(
+        check_range(self.d_max > 0, "scenario.d_max", "> 0", self.d_max)
+        check_range(self.max_duration > 0, "scenario.max_duration", "> 0", self.max_duration)
+        check_range(
             0 < self.ego_speed <= self.ego_max_speed,
             "scenario.ego_speed",
             f"(0, ego_max_speed={self.ego_max_speed}]",
             self.ego_speed,
         )
         if self.kind == "overtake":
-            _check(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
-            _check(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
+            check_range(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
+            check_range(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
 
 
 def highway_scenario(**overrides: Any) -> ScenarioParams:
@@ -415,14 +404,14 @@ class SimParams:
 
     def __post_init__(self) -> None:
         check_types(self, "sim")
-        _check(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
-        _check(
+        check_range(0 < self.dt <= 0.1, "sim.dt", "(0, 0.1]", self.dt)
+        check_range(
             0 < self.decision_interval <= 10.0,
             "sim.decision_interval",
             "(0, 10] s",
             self.decision_interval,
         )
-        _check(self.near_distance >= 0, "sim.near_distance", ">= 0", self.near_distance)
+        check_range(self.near_distance >= 0, "sim.near_distance", ">= 0", self.near_distance)
         # Δv / obs_speed must stay in the observation Box's [-2, 2]: the largest speed
         # difference is a car against a stopped ego, or an oncoming car against the ego.
         sc, tr = self.scenario, self.traffic
@@ -430,27 +419,27 @@ class SimParams:
         spread = (
             car_max + sc.ego_max_speed if sc.kind == "overtake" else max(car_max, sc.ego_max_speed)
         )
-        _check(
+        check_range(
             self.obs_speed >= spread / 2,
             "sim.obs_speed",
             f">= {spread / 2:g} m/s (half the largest speed difference, so that Δv/obs_speed "
             "stays in [-2, 2])",
             self.obs_speed,
         )
-        _check(
+        check_range(
             self.obs_distance is None or self.obs_distance > 0,
             "sim.obs_distance",
             "> 0 or None (the scenario's default)",
             self.obs_distance,
         )
-        _check(
+        check_range(
             self.obs_lane_flags in OBS_LANE_FLAGS,
             "sim.obs_lane_flags",
             " | ".join(repr(f) for f in OBS_LANE_FLAGS),
             self.obs_lane_flags,
         )
         n = self.decision_interval / self.dt
-        _check(
+        check_range(
             abs(n - round(n)) < 1e-9,
             "sim.decision_interval",
             "a multiple of dt",

@@ -14,6 +14,7 @@ import numpy as np
 
 from truck_lanes.sim.params import SimParams
 from truck_lanes.sim.trajectory import draw_trajectory
+from truck_lanes.sim.validation import ParamError
 
 
 @dataclass(frozen=True)
@@ -152,14 +153,14 @@ def generate(rng: np.random.Generator, params: SimParams, n_segments: int) -> Sc
     """Draw an initial state, redrawing those that start with an unavoidable collision.
 
     Raises:
-        ValueError: more than ``scenario.max_rejections`` redraws in a row.
+        ParamError: more than ``scenario.max_rejections`` redraws in a row.
     """
     draw = _highway if params.scenario.kind == "highway" else _overtake
     for rejections in range(params.scenario.max_rejections + 1):
         sc = draw(rng, params, n_segments)
         if not unavoidable(sc, params):
             return Scenario(**{**sc.__dict__, "rejections": rejections})
-    raise ValueError(
+    raise ParamError(
         f"scenario.max_rejections={params.scenario.max_rejections} exceeded: every initial "
         "state drawn starts with an unavoidable collision; check the scenario parameters"
     )
