@@ -18,6 +18,7 @@ import pytest
 from truck_lanes.envs import ENV_IDS
 from truck_lanes.envs import rendering as R
 from truck_lanes.sim.core import Scene
+from truck_lanes.sim.validation import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -196,7 +197,8 @@ def test_bad_outputs_fail_before_the_episode(monkeypatch):
         "find_spec",
         lambda name, *a: None if name == "imageio_ffmpeg" else real_find_spec(name, *a),
     )
-    with pytest.raises(ImportError, match=r"pip install imageio-ffmpeg.*\.gif"):
+    # A user error (one line, status 2) naming the extra, not an ImportError's traceback.
+    with pytest.raises(UserError, match=r'pip install "truck_lanes\[video\]".*\.gif'):
         cli.check_out("ep.mp4")
 
 

@@ -21,8 +21,10 @@ from __future__ import annotations
 import importlib.util
 import logging
 import shlex
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -160,23 +162,38 @@ def _conf_dir() -> Path | None:
     return Path(CONFIG_PATH)
 
 
-_STARTED_NS = [time.time_ns()]
-"""When :func:`main` started: a folder changed since then was made by this command."""
+_BEFORE: dict[str, Any] = {"ns": time.time_ns(), "existing": None}
+"""When :func:`main` started, and which of an explicit ``hydra.run.dir`` and its parents
+existed then (None: no such argument)."""
 _CLOCK_SLACK_NS = 50_000_000
 """File times come from the kernel's coarse clock, a few ms behind ``time.time_ns``."""
 
 
-def remove_new_empty_dirs(folder: Path, since_ns: int) -> None:
-    """Remove ``folder`` and its parents while each is empty and was made since ``since_ns``.
+def _note_start(argv: list[str]) -> None:
+    _BEFORE["ns"], _BEFORE["existing"] = time.time_ns(), None
+    for arg in argv:
+        if arg.startswith("hydra.run.dir=") and "${" not in arg:
+            path = Path(arg.split("=", 1)[1]).expanduser().resolve()
+            _BEFORE["existing"] = {p for p in (path, *path.parents) if p.exists()}
 
-    Hydra creates the run directory before the config is checked; a run refused at start
-    leaves nothing behind. A folder that holds anything, or that is older, stays.
+
+def remove_new_empty_dirs(folder: Path) -> None:
+    """Remove ``folder`` and its parents while each is empty and new since :func:`main`.
+
+    Hydra creates the run directory before the config is checked, so a run refused at start
+    would leave an empty folder. New means: not there at start (an explicit
+    ``hydra.run.dir``), else below the current folder and changed since the start.
     """
-    cwd = Path.cwd().resolve()
+    cwd, existing = Path.cwd().resolve(), _BEFORE["existing"]
     folder = folder.resolve()
     while folder != cwd and folder.parent != folder and folder.is_dir():
         try:
-            if any(folder.iterdir()) or folder.stat().st_ctime_ns < since_ns - _CLOCK_SLACK_NS:
+            if existing is not None:
+                old = folder in existing
+            else:
+                changed = folder.stat().st_ctime_ns
+                old = cwd not in folder.parents or changed < _BEFORE["ns"] - _CLOCK_SLACK_NS
+            if old or any(folder.iterdir()):
                 return
             folder.rmdir()
         except OSError:
@@ -191,14 +208,14 @@ def _hydra_main(cfg: DictConfig) -> float | None:
     try:
         result: TrainSummary = report_user_errors(lambda: train(cfg))
     except BaseException:
-        remove_new_empty_dirs(Path(HydraConfig.get().runtime.output_dir), _STARTED_NS[0])
+        remove_new_empty_dirs(Path(HydraConfig.get().runtime.output_dir))
         raise
     return result.last_performance_index
 
 
 def main() -> None:
     """Entry point (``truck-lanes-run``); returns through Hydra (see the module docstring)."""
-    _STARTED_NS[0] = time.time_ns()
+    _note_start(sys.argv[1:])
     cli_main(_hydra_main, help_text)
 
 
