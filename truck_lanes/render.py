@@ -139,8 +139,8 @@ def check_out(out: str | Path) -> Path:
     """``out`` as a path, once it is known that :func:`write_video` can write it.
 
     Raises:
-        ParamError: A suffix other than ``.gif`` or ``.mp4``.
-        UserError: An MP4 without the ``video`` extra (the imageio-ffmpeg package).
+        UserError: A suffix other than ``.gif`` or ``.mp4``, or an MP4 without the ``video``
+            extra (the imageio-ffmpeg package).
     """
     path = Path(out)
     suffix = path.suffix.lower()

@@ -37,6 +37,7 @@ from truck_lanes.agents.checkpoints import (
 )
 from truck_lanes.agents.policy import SB3Policy
 from truck_lanes.envs.evaluation import EvalResult, evaluate
+from truck_lanes.sim.validation import check_range
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +109,7 @@ class PaperEvalCallback(BaseCallback):
         verbose: int = 1,
     ) -> None:
         super().__init__(verbose=verbose)
-        if eval_freq <= 0:
-            raise ValueError(f"eval_freq={eval_freq}: must be > 0")
+        check_range(eval_freq > 0, "eval_freq", "> 0", eval_freq)
         self.run_dir = Path(run_dir)
         self.scenario = scenario
         self.eval_freq = eval_freq

@@ -16,6 +16,7 @@ import torch as th
 from stable_baselines3 import DQN
 
 from truck_lanes.agents.dqn import DoubleDQN
+from truck_lanes.sim.validation import MissingFileError, UserError
 
 AGENT_BY_N_ACTIONS = {3: "agent1", 6: "agent2"}
 """The action-space size identifies the agent (docs/environments.md)."""
@@ -36,7 +37,7 @@ class SB3Policy:
     def __init__(self, model: DQN, name: str = "dqn") -> None:
         n_actions = int(model.action_space.n)  # type: ignore[attr-defined]
         if n_actions not in AGENT_BY_N_ACTIONS:
-            raise ValueError(f"model has {n_actions} actions; expected 3 (agent1) or 6 (agent2)")
+            raise UserError(f"model has {n_actions} actions; expected 3 (agent1) or 6 (agent2)")
         self.model = model
         self.name = name
         self.agent = AGENT_BY_N_ACTIONS[n_actions]
@@ -73,17 +74,17 @@ def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
         The policy, named after the file.
 
     Raises:
-        FileNotFoundError: ``path`` does not exist.
-        ValueError: ``path`` is not a readable SB3 DQN checkpoint.
+        MissingFileError: ``path`` does not exist (a ``FileNotFoundError``).
+        UserError: ``path`` is not a readable SB3 DQN checkpoint.
     """
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"policy checkpoint not found: {p}")
+        raise MissingFileError(f"policy checkpoint not found: {p}")
     if not zipfile.is_zipfile(p):
-        raise ValueError(f"policy checkpoint {p} is not an SB3 .zip file")
+        raise UserError(f"policy checkpoint {p} is not an SB3 .zip file")
     try:
         model = DoubleDQN.load(p, device=device)
     except Exception as exc:  # SB3 raises many kinds; name the file in one clear error.
-        raise ValueError(f"could not load policy checkpoint {p}: {exc}") from exc
+        raise UserError(f"could not load policy checkpoint {p}: {exc}") from exc
     name = p.parent.name + "/" + p.stem if p.parent.name else p.stem
     return SB3Policy(model, name=name)
