@@ -123,7 +123,7 @@ def test_without_amx_bf16_says_so_once_and_runs_fp32(monkeypatch, caplog):
 
 
 def test_unknown_precisions_are_rejected_naming_the_field():
-    with pytest.raises(ValueError, match=r"train\.precision='fp16'.*\['fp32', 'bf16'\]"):
+    with pytest.raises(ValueError, match=r"train\.precision='fp16' is not allowed: .*fp32, bf16"):
         TrainConfig(precision="fp16")
     with pytest.raises(ValueError, match="precision='half'"):
         DoubleDQN(env=StubTruckEnv("agent2"), precision="half")

@@ -45,7 +45,7 @@ from truck_lanes.cli_common import (
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
 from truck_lanes.envs.safety import SafetyLayer
-from truck_lanes.sim.validation import check_range
+from truck_lanes.sim.validation import ParamError, check_range
 
 
 @dataclass
@@ -89,7 +89,7 @@ def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path,
     if cfg.out:
         summary = Path(cfg.out)
         if summary.suffix.lower() != ".csv":
-            raise UserError(f"out={cfg.out!r} must end in .csv")
+            raise ParamError(f"out={cfg.out!r} is not allowed: choose a name ending in .csv")
         episodes = summary.with_name(summary.stem + "_episodes.csv")
         for p in (summary, episodes):
             if p.exists():

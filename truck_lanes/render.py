@@ -38,7 +38,7 @@ from truck_lanes.cli_common import (
 )
 from truck_lanes.envs import ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
-from truck_lanes.sim.validation import check_choice, check_range
+from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -139,14 +139,15 @@ def check_out(out: str | Path) -> Path:
     """``out`` as a path, once it is known that :func:`write_video` can write it.
 
     Raises:
-        UserError: A suffix other than ``.gif`` or ``.mp4``, or an MP4 without the ``video``
-            extra (the imageio-ffmpeg package).
+        ParamError: A suffix other than ``.gif`` or ``.mp4``.
+        UserError: An MP4 without the ``video`` extra (the imageio-ffmpeg package).
     """
     path = Path(out)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
-        raise UserError(
-            f"out={str(out)!r} has an unsupported suffix: use one of {', '.join(VIDEO_SUFFIXES)}"
+        raise ParamError(
+            f"out={str(out)!r} is not allowed: choose a name ending in one of "
+            f"{', '.join(VIDEO_SUFFIXES)}"
         )
     if suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
         raise UserError(
