@@ -20,10 +20,12 @@ from __future__ import annotations
 import importlib.util
 import logging
 import shlex
+import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
@@ -36,6 +38,7 @@ from truck_lanes.cli_common import (
     cli_main,
     describe_fields,
     report_user_errors,
+    store_schema,
 )
 
 log = logging.getLogger("truck_lanes.run")
@@ -57,8 +60,7 @@ def _config_path() -> str:
 
 CONFIG_PATH = _config_path()
 
-cs = ConfigStore.instance()
-cs.store(name="run_schema", node=RunConfig)
+store_schema("run_schema", RunConfig)
 
 
 def _write_hydra_files(cfg: DictConfig, out_dir: Path) -> None:
@@ -192,16 +194,60 @@ def _conf_dir() -> Path | None:
     return Path(CONFIG_PATH)
 
 
+_BEFORE: dict[str, Any] = {"ns": time.time_ns(), "existing": None}
+"""When :func:`main` started, and which of an explicit ``hydra.run.dir`` and its parents
+existed then (None: no such argument)."""
+_CLOCK_SLACK_NS = 50_000_000
+"""File times come from the kernel's coarse clock, a few ms behind ``time.time_ns``."""
+
+
+def _note_start(argv: list[str]) -> None:
+    _BEFORE["ns"], _BEFORE["existing"] = time.time_ns(), None
+    for arg in argv:
+        if arg.startswith("hydra.run.dir=") and "${" not in arg:
+            path = Path(arg.split("=", 1)[1]).expanduser().resolve()
+            _BEFORE["existing"] = {p for p in (path, *path.parents) if p.exists()}
+
+
+def remove_new_empty_dirs(folder: Path) -> None:
+    """Remove ``folder`` and its parents while each is empty and new since :func:`main`.
+
+    Hydra creates the run directory before the config is checked, so a run refused at start
+    would leave an empty folder. New means: not there at start (an explicit
+    ``hydra.run.dir``), else below the current folder and changed since the start.
+    """
+    cwd, existing = Path.cwd().resolve(), _BEFORE["existing"]
+    folder = folder.resolve()
+    while folder != cwd and folder.parent != folder and folder.is_dir():
+        try:
+            if existing is not None:
+                old = folder in existing
+            else:
+                changed = folder.stat().st_ctime_ns
+                old = cwd not in folder.parents or changed < _BEFORE["ns"] - _CLOCK_SLACK_NS
+            if old or any(folder.iterdir()):
+                return
+            folder.rmdir()
+        except OSError:
+            return
+        folder = folder.parent
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_main(cfg: DictConfig) -> float | None:
     if HydraConfig.get().mode == RunMode.MULTIRUN:
         return train(cfg).last_performance_index  # Hydra reports a failed job itself
-    result: TrainSummary = report_user_errors(lambda: train(cfg))
+    try:
+        result: TrainSummary = report_user_errors(lambda: train(cfg))
+    except BaseException:
+        remove_new_empty_dirs(Path(HydraConfig.get().runtime.output_dir))
+        raise
     return result.last_performance_index
 
 
 def main() -> None:
     """Entry point (``truck-lanes-run``); returns through Hydra (see the module docstring)."""
+    _note_start(sys.argv[1:])
     cli_main(_hydra_main, help_text)
 
 
