@@ -17,8 +17,9 @@ from stable_baselines3 import DQN
 
 from truck_lanes.agents.dqn import DoubleDQN
 
-AGENT_BY_N_ACTIONS = {3: "agent1", 6: "agent2"}
-"""The action-space size identifies the agent (docs/environments.md)."""
+AGENT_BY_N_ACTIONS = {3: "agent1", 4: "agent2", 6: "agent2"}
+"""The action-space size identifies the agent (docs/environments.md): 4 is Agent2 at the
+crossing, its longitudinal actions, the first four of Agent2's six."""
 
 
 class SB3Policy:
@@ -36,7 +37,7 @@ class SB3Policy:
     def __init__(self, model: DQN, name: str = "dqn") -> None:
         n_actions = int(model.action_space.n)  # type: ignore[attr-defined]
         if n_actions not in AGENT_BY_N_ACTIONS:
-            raise ValueError(f"model has {n_actions} actions; expected 3 (agent1) or 6 (agent2)")
+            raise ValueError(f"model has {n_actions} actions; expected 3 (agent1), 4 or 6 (agent2)")
         self.model = model
         self.name = name
         self.agent = AGENT_BY_N_ACTIONS[n_actions]

@@ -51,6 +51,11 @@ class EpisodeStats:
     """Decisions taken in total."""
     rejections: np.ndarray
     """Initial states redrawn per episode."""
+    route: np.ndarray | None = None
+    """Per episode, the distance that completes it [m], where the scenario has one (the
+    crossing); else None and p̃ uses ``scenario.d_max``."""
+    forced_braking: np.ndarray | None = None
+    """Decisions in which a car braked harder than b_safe for the truck (the crossing)."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,9 @@ class EvalResult:
     interventions: dict[str, float] = field(default_factory=dict)
     """Safety-layer interventions per episode, by kind; empty without the layer
     (:class:`~truck_lanes.envs.safety.SafetyLayer`)."""
+    forced_braking: float | None = None
+    """Forced-braking events per episode (decisions in which a car braked harder than
+    b_safe for the truck), where the scenario has them (the crossing); else None."""
 
     def pi_histogram(self) -> np.ndarray:
         """Counts of p̃ over :data:`PI_HIST_EDGES`."""
@@ -100,6 +108,8 @@ class EvalResult:
             row[f"pi_hist/{i}"] = float(count)
         for kind, per_episode in self.interventions.items():
             row[f"interventions/{kind}"] = per_episode
+        if self.forced_braking is not None:
+            row["forced_braking"] = self.forced_braking
         row["wall_time"] = self.wall_time
         return row
 
@@ -118,6 +128,8 @@ class EvalResult:
             "  action shares              "
             + ", ".join(f"{k} {100 * v:.2f}%" for k, v in self.action_shares.items()),
         ]
+        if self.forced_braking is not None:
+            lines.append(f"  forced braking / episode   {self.forced_braking:7.3f}")
         if self.interventions:
             lines.append(
                 "  safety interventions / ep. "
@@ -184,6 +196,8 @@ def run_episodes(
         action_counts=counts,
         steps=steps,
         rejections=sim.rejections.copy(),
+        route=end.get("route"),
+        forced_braking=end.get("forced_braking"),
     )
 
 
@@ -214,7 +228,7 @@ def evaluate(
     t0 = time.perf_counter()
     ref = reference_episodes(params, seed_base, n_episodes)
     ep = run_episodes(policy, params, seed_base + np.arange(n_episodes), progress)
-    d_max = params.scenario.d_max
+    d_max = ep.route if ep.route is not None else params.scenario.d_max
     pi = (np.minimum(ep.distance, d_max) / d_max) * (ep.mean_speed / ref.mean_speed)
     crashed = ep.collided | ep.off_road
     total = max(int(ep.action_counts.sum()), 1)
@@ -237,5 +251,8 @@ def evaluate(
         episodes=ep,
         interventions=(
             policy.interventions.per_episode() if isinstance(policy, SafetyLayer) else {}
+        ),
+        forced_braking=(
+            float(np.mean(ep.forced_braking)) if ep.forced_braking is not None else None
         ),
     )

@@ -71,14 +71,15 @@ class RandomPolicy:
     Args:
         agent: ``"agent1"`` or ``"agent2"``.
         seed: Seed of the policy's generator.
+        n_actions: Draw among the first ``n_actions`` actions only; None: all of them.
     """
 
-    def __init__(self, agent: str = "agent2", seed: int = 0) -> None:
+    def __init__(self, agent: str = "agent2", seed: int = 0, n_actions: int | None = None) -> None:
         if agent not in AGENTS:
             raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
         self.agent = agent
         self.name = f"random-{agent}"
-        self._n = len(ACTION_NAMES[agent])
+        self._n = n_actions or len(ACTION_NAMES[agent])
         self._rng = np.random.default_rng(seed)
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
@@ -86,8 +87,16 @@ class RandomPolicy:
         return self._rng.integers(0, self._n, size=len(rows))
 
 
-def reference_for(scenario: str) -> ReferencePolicy:
-    """The paper's reference of a scenario: IDM+MOBIL on the highway, IDM when overtaking."""
+def reference_for(scenario: str) -> Policy:
+    """The paper's reference of a scenario.
+
+    IDM+MOBIL on the highway, IDM when overtaking, and at the crossing IDM with the HCM's
+    gap acceptance (:class:`~truck_lanes.envs.crossing_policies.GapAcceptanceDriver`).
+    """
+    if scenario == "crossing":
+        from truck_lanes.envs.crossing_policies import GapAcceptanceDriver
+
+        return GapAcceptanceDriver()
     return ReferencePolicy(lane_changes=scenario == "highway")
 
 
@@ -96,15 +105,23 @@ def make_policy(
 ) -> Policy:
     """A scripted policy by name: ``reference``, ``stay`` or ``random``.
 
+    At the crossing ``stay`` is :class:`~truck_lanes.envs.crossing_policies.EmptyRoadDriver`
+    (wait for an empty road), and ``random`` draws among its four actions.
+
     Raises:
         ValueError: an unknown name, naming the allowed ones.
     """
     if name == "reference":
         return reference_for(scenario)
     if name == "stay":
+        if scenario == "crossing":
+            from truck_lanes.envs.crossing_policies import EmptyRoadDriver
+
+            return EmptyRoadDriver()
         return StayPolicy()
     if name == "random":
-        return RandomPolicy(agent or "agent2", seed)
+        # At the crossing: Agent2's first four actions, the crossing's own.
+        return RandomPolicy(agent or "agent2", seed, 4 if scenario == "crossing" else None)
     raise ValueError(
         f"policy={name!r} is not allowed: choose one of {', '.join(SCRIPTED)} "
         "or a path to a trained model (.zip)"

@@ -19,12 +19,14 @@ from truck_lanes.sim.params import (
     SimParams,
     check_range,
     check_types,
+    crossing_scenario,
     highway_scenario,
     overtake_scenario,
 )
 
 SCENARIOS = SCENARIO_KINDS
-"""The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``."""
+"""The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``,
+``"crossing"``."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,11 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
             )
         return sim
     overrides = dict(sim or {})
-    base_scenario = highway_scenario if scenario == "highway" else overtake_scenario
+    base_scenario = {
+        "highway": highway_scenario,
+        "overtake": overtake_scenario,
+        "crossing": crossing_scenario,
+    }[scenario]
     sc_overrides = overrides.pop("scenario", {})
     if not isinstance(sc_overrides, Mapping):
         raise ParamTypeError(

@@ -8,6 +8,7 @@ Modules:
     trajectory: position-indexed desired-speed trajectories.
     geometry: oriented-box collision tests.
     scenario: highway and overtaking initial states with the rejection rule.
+    crossing: the unsignalled crossing, its kernels and :class:`CrossingSim`.
     layout: the state arrays' columns, the packed parameters and the observation layout.
     leaders: the neighbour searches of IDM and MOBIL.
     core: the batched kernels and :class:`BatchedSim`, with a typed view of the ego's status.
@@ -25,12 +26,14 @@ from truck_lanes.sim.layout import (
 from truck_lanes.sim.params import (
     SCENARIO_KINDS,
     BodyParams,
+    CrossingParams,
     IDMParams,
     LateralParams,
     MOBILParams,
     ScenarioParams,
     SimParams,
     TrafficParams,
+    crossing_scenario,
     highway_scenario,
     overtake_scenario,
 )
@@ -44,6 +47,7 @@ __all__ = [
     "SCENARIO_KINDS",
     "BatchedSim",
     "BodyParams",
+    "CrossingParams",
     "EgoPose",
     "EgoStatus",
     "IDMParams",
@@ -55,6 +59,7 @@ __all__ = [
     "SimParams",
     "TrafficParams",
     "VehicleStatus",
+    "crossing_scenario",
     "highway_scenario",
     "obs_bounds",
     "obs_slot",

@@ -460,6 +460,18 @@ class BatchedSim:
         batch_size: Number of episodes held at once.
     """
 
+    def __new__(cls, params: SimParams | None = None, batch_size: int = 1) -> BatchedSim:
+        """A :class:`~truck_lanes.sim.crossing.CrossingSim` for the crossing, else this class.
+
+        The crossing runs its own kernels behind this API, so every caller that builds a
+        BatchedSim runs it unchanged.
+        """
+        if cls is BatchedSim and params is not None and params.scenario.kind == "crossing":
+            from truck_lanes.sim.crossing import CrossingSim
+
+            return super().__new__(CrossingSim)
+        return super().__new__(cls)
+
     def __init__(self, params: SimParams, batch_size: int = 1) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is out of range: allowed >= 1")

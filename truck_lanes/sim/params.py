@@ -277,7 +277,7 @@ class TrafficParams:
         _check(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
 
 
-SCENARIO_KINDS = ("highway", "overtake")
+SCENARIO_KINDS = ("highway", "overtake", "crossing")
 """The scenarios the simulator can draw; ``truck_lanes.envs.SCENARIOS`` names them."""
 
 
@@ -290,7 +290,8 @@ class ScenarioParams:
     """
 
     kind: str = "highway"
-    """``"highway"`` or ``"overtake"``."""
+    """``"highway"``, ``"overtake"`` or ``"crossing"`` (its own parameters:
+    :class:`CrossingParams`)."""
     n_lanes: int = 3
     """Number of lanes; lane 0 is the rightmost [-]."""
     lane_width: float = 3.5
@@ -359,6 +360,8 @@ class ScenarioParams:
         if self.kind == "overtake":
             _check(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
             _check(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
+        if self.kind == "crossing":
+            _check(self.n_lanes == 1, "scenario.n_lanes", "1 for 'crossing'", self.n_lanes)
 
 
 def highway_scenario(**overrides: Any) -> ScenarioParams:
@@ -377,9 +380,67 @@ def overtake_scenario(**overrides: Any) -> ScenarioParams:
     return _replace(base, overrides, "scenario")
 
 
-OBS_DISTANCE = {"highway": 200.0, "overtake": 1000.0}
+def crossing_scenario(**overrides: Any) -> ScenarioParams:
+    """The unsignalled crossing (TruckCrossing-v0): one lane, 8 priority-road cars.
+
+    The truck's road is 15 m/s at most; its start and the priority road are
+    :class:`CrossingParams` (docs/environments.md, "TruckCrossing-v0").
+    """
+    base = ScenarioParams(
+        kind="crossing",
+        n_lanes=1,
+        ego_lane=0,
+        n_cars=8,
+        ego_speed=15.0,
+        ego_max_speed=15.0,
+        d_max=300.0,
+        max_duration=200.0,
+    )
+    return _replace(base, overrides, "scenario")
+
+
+@dataclass(frozen=True)
+class CrossingParams:
+    """The unsignalled crossing: geometry, the truck's start and the priority road's traffic.
+
+    The truck drives along x on its own one-lane road (centre y = 0); the priority road runs
+    along y with one lane per direction, centred on x = 0. docs/environments.md,
+    "TruckCrossing-v0", gives the reason for each value.
+    """
+
+    stop_setback: float = 2.0
+    """Stop line before the priority road's edge [m]."""
+    start_range: tuple[float, float] = (100.0, 200.0)
+    """Truck front bumper to the stop line at the start [m]."""
+    start_speed_range: tuple[float, float] = (5.0, 15.0)
+    """Initial truck speed [m/s]."""
+    clear_distance: float = 50.0
+    """The episode is truncated once the trailer's rear is this far past the priority
+    road's far edge [m]."""
+    car_speed_range: tuple[float, float] = (11.1, 16.7)
+    """Desired speeds of the priority-road cars' trajectories (40-60 km/h) [m/s]."""
+    flow_range: tuple[float, float] = (200.0, 900.0)
+    """Flow per direction, drawn once per episode and direction [veh/h]."""
+    min_headway: float = 2.0
+    """Least time headway between successive arrivals in one direction [s]."""
+    first_arrival: tuple[float, float] = (0.0, 20.0)
+    """Arrival at the conflict point of each direction's first car, from the start [s]."""
+
+    def __post_init__(self) -> None:
+        check_types(self, "crossing")
+        for name in ("start_range", "start_speed_range", "car_speed_range", "flow_range"):
+            lo, hi = getattr(self, name)
+            _check(0 < lo <= hi, f"crossing.{name}", "0 < low <= high", (lo, hi))
+        lo, hi = self.first_arrival
+        _check(0 <= lo <= hi, "crossing.first_arrival", "0 <= low <= high", (lo, hi))
+        for name in ("stop_setback", "clear_distance", "min_headway"):
+            _check(getattr(self, name) >= 0, f"crossing.{name}", ">= 0", getattr(self, name))
+
+
+OBS_DISTANCE = {"highway": 200.0, "overtake": 1000.0, "crossing": 250.0}
 """Default Δs_max per scenario kind [m] (envs 0.2). A pass of a slow car takes about 13 s
-while the oncoming cars close at 42-49 m/s, so overtaking needs about 600 m of sight."""
+while the oncoming cars close at 42-49 m/s, so overtaking needs about 600 m of sight. At the
+crossing 250 m covers the truck's farthest start and 15 s of a priority car's approach."""
 
 OBS_LANE_FLAGS = ("setpoint", "front_axle")
 """Allowed ``SimParams.obs_lane_flags``: envs 0.2 default first, then the 0.1 behaviour."""
@@ -396,6 +457,8 @@ class SimParams:
     traffic: TrafficParams = field(default_factory=TrafficParams)
     truck: BodyParams = field(default_factory=truck_body)
     car: BodyParams = field(default_factory=car_body)
+    crossing: CrossingParams = field(default_factory=CrossingParams)
+    """The crossing's own parameters; read only when ``scenario.kind == "crossing"``."""
     dt: float = 0.1
     """Integration step [s]: 0.1 s or finer (docs/simulator.md, "Kinematics")."""
     decision_interval: float = 1.0
@@ -449,6 +512,13 @@ class SimParams:
             " | ".join(repr(f) for f in OBS_LANE_FLAGS),
             self.obs_lane_flags,
         )
+        if sc.kind == "crossing":
+            _check(
+                self.crossing.start_speed_range[1] <= sc.ego_max_speed,
+                "crossing.start_speed_range",
+                f"high <= scenario.ego_max_speed={sc.ego_max_speed}",
+                self.crossing.start_speed_range,
+            )
         n = self.decision_interval / self.dt
         _check(
             abs(n - round(n)) < 1e-9,

@@ -1,0 +1,188 @@
+"""Drivers of the crossing (TruckCrossing-v0): the reference, its baselines, a script.
+
+- :class:`GapAcceptanceDriver`, the reference: IDM towards the stop line, a stop, then gap
+  acceptance with the Highway Capacity Manual's critical headway for a heavy vehicle
+  crossing a two-lane major street (docs/environments.md, "TruckCrossing-v0").
+- :class:`EmptyRoadDriver`, the ``stay``-like baseline: the same, but it only goes once no
+  car approaches within sight (what never collides, and what it costs).
+- :class:`CrossingScriptedDriver`: a rule on the 27-float observation, in Agent2's
+  longitudinal actions.
+
+The first two act as Agent1 (action 0, the speed from IDM) and read the simulator state,
+as the other cases' reference does; they release the truck's stop-line hold through
+:meth:`~truck_lanes.sim.crossing.CrossingSim.hold`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from truck_lanes.sim.core import BatchedSim
+from truck_lanes.sim.crossing import X_HOLD, CrossingSim, stop_line
+from truck_lanes.sim.layout import V_ACTIVE, V_DIR, V_V, V_X, V_Y
+
+KEEP, BRAKE2, BRAKE9, ACCEL2 = range(4)
+
+
+@dataclass(frozen=True)
+class GapAcceptanceParams:
+    """Gap acceptance of the reference driver (docs/environments.md, "TruckCrossing-v0").
+
+    The critical headway is the Highway Capacity Manual's (HCM 6th ed., 2016, Chapter 20,
+    TWSC intersections, Exhibit 20-11): base 6.5 s for a minor-street through movement
+    across a two-lane major street, plus the heavy-vehicle adjustment t_c,HV = 1.0 s for a
+    two-lane major street times P_HV = 1 (the truck itself is the heavy vehicle).
+    """
+
+    critical_gap: float = 7.5
+    """Least lag, to the next car's arrival at the truck's path, that the driver accepts [s]."""
+    at_line: float = 1.0
+    """The truck is at the stop line once its front is this close to it [m] ..."""
+    stopped_speed: float = 1.0
+    """... and it is this slow [m/s]."""
+
+
+def _crossing_sim(sim: BatchedSim) -> CrossingSim:
+    if not isinstance(sim, CrossingSim):
+        raise ValueError(
+            f"this driver runs the crossing only, not scenario.kind={sim.params.scenario.kind!r}"
+        )
+    return sim
+
+
+def lags(sim: CrossingSim, rows: np.ndarray) -> np.ndarray:
+    """Per row, the time until the next car's front reaches the truck's path [s].
+
+    0 while a car is in the path; infinite when every car has passed it. Each car at its
+    current speed.
+    """
+    p = sim.params
+    veh = sim.veh[rows, 1:]
+    hl, hw_t = 0.5 * p.car.length, 0.5 * p.truck.width
+    s = veh[..., V_DIR] * veh[..., V_Y]
+    to_path = -hw_t - (s + hl)
+    passed = (s - hl >= hw_t) | (veh[..., V_ACTIVE] == 0.0)
+    t = np.where(to_path > 0.0, to_path / np.maximum(veh[..., V_V], 0.1), 0.0)
+    return np.where(passed, np.inf, t).min(axis=1, initial=np.inf)
+
+
+def sight(sim: CrossingSim, rows: np.ndarray) -> np.ndarray:
+    """Per row, the distance of the nearest car that has not passed the truck's path [m]."""
+    p = sim.params
+    veh = sim.veh[rows, 1:]
+    hl, hw_t = 0.5 * p.car.length, 0.5 * p.truck.width
+    s = veh[..., V_DIR] * veh[..., V_Y]
+    passed = (s - hl >= hw_t) | (veh[..., V_ACTIVE] == 0.0)
+    return np.where(passed, np.inf, -s).min(axis=1, initial=np.inf)
+
+
+class GapAcceptanceDriver:
+    """The crossing's reference: IDM to the stop line, then gap acceptance (HCM).
+
+    While held, the truck's IDM treats the stop line as a standing obstacle. Once the truck
+    stands at the line, the driver releases it when the lag to the next conflicting car,
+    from either direction, is at least the critical gap; released, the IDM drives on the
+    free road and never stops again.
+
+    Args:
+        params: the gap acceptance; default :class:`GapAcceptanceParams`.
+    """
+
+    agent = "agent1"
+
+    def __init__(self, params: GapAcceptanceParams | None = None) -> None:
+        self.params = params or GapAcceptanceParams()
+        self.name = "reference"
+
+    def accept(self, sim: CrossingSim, rows: np.ndarray) -> np.ndarray:
+        """Whether each row's traffic leaves a gap the driver accepts now."""
+        return lags(sim, rows) >= self.params.critical_gap
+
+    def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+        """Action 0 (IDM) for every row; releases the hold where a gap is accepted."""
+        cs = _crossing_sim(sim)
+        pr = self.params
+        front = cs.veh[rows, 0, V_X] + cs.params.truck.front_from_rear_axle
+        at_line = (front >= stop_line(cs.params) - pr.at_line) & (
+            cs.veh[rows, 0, V_V] <= pr.stopped_speed
+        )
+        held = cs.cx[rows, X_HOLD] != 0.0
+        go = held & at_line & self.accept(cs, rows)
+        cs.hold(rows, held & ~go)
+        return np.zeros(len(rows), dtype=np.int64)
+
+
+class EmptyRoadDriver(GapAcceptanceDriver):
+    """``stay`` at the crossing: stop at the line and go only when no car is within sight.
+
+    "Within sight" is the observation's range Δs_max (250 m, 15 s at the fastest cars'
+    speed, twice the reference's critical gap).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.name = "stay"
+
+    def accept(self, sim: CrossingSim, rows: np.ndarray) -> np.ndarray:
+        """Whether no car that has not passed is within Δs_max of the truck's path."""
+        return sight(sim, rows) > sim.params.obs_range
+
+
+@dataclass(frozen=True)
+class CrossingScriptedParams:
+    """Thresholds of :class:`CrossingScriptedDriver`, set by hand."""
+
+    margin: float = 2.0
+    """The truck must clear the far lane this long before the next car arrives [s]."""
+    comfort: float = 1.5
+    """Braking needed to stop at the line above which it brakes at 2 m/s² [m/s²]."""
+    hard: float = 3.5
+    """... and above which it brakes at 9 m/s² [m/s²]."""
+
+
+class CrossingScriptedDriver:
+    """A rule on the observation alone, in the crossing's actions (Agent2's first four).
+
+    It accelerates at +2 m/s² through the crossing when every approaching car arrives,
+    at its observed speed, ``margin`` after the truck, accelerating, has cleared the
+    priority road; otherwise it brakes to stop at the stop line and waits there. Once its
+    front is on the priority road it does not stop.
+    """
+
+    agent = "agent2"
+
+    def __init__(self, params: CrossingScriptedParams | None = None) -> None:
+        self.params = params or CrossingScriptedParams()
+        self.name = "scripted-crossing"
+
+    def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+        """One action per row from the observation."""
+        pr = self.params
+        p = sim.params
+        r_obs, v_max = p.obs_range, p.scenario.ego_max_speed
+        v = obs[:, 0].astype(float) * v_max
+        to_road = obs[:, 1].astype(float) * r_obs
+        to_clear = obs[:, 2].astype(float) * r_obs
+        ds = obs[:, 3::3].astype(float) * r_obs
+        v_car = obs[:, 4::3].astype(float) * p.obs_speed
+        present = obs[:, 5::3] != 0.0
+        hl, hw_t = 0.5 * p.car.length, 0.5 * p.truck.width
+        # Time for the trailer's rear to clear the far edge, accelerating at 2 m/s² to v_max.
+        dist = np.maximum(to_clear + p.car.width, 0.0)
+        t_full = (v_max - v) / 2.0
+        d_full = v * t_full + t_full**2
+        t_acc = (-v + np.sqrt(v**2 + 4.0 * dist)) / 2.0
+        t_clear = np.where(dist <= d_full, t_acc, t_full + (dist - d_full) / v_max)
+        approaching = present & (ds + hl + hw_t > 0.0)
+        arrive = np.where(approaching, (ds - hl - hw_t) / np.maximum(v_car, 0.1), np.inf)
+        go = arrive.min(axis=1, initial=np.inf) >= t_clear + pr.margin
+        committed = to_road <= 0.0
+        stop_gap = np.maximum(to_road - p.crossing.stop_setback, 0.05)
+        need = v**2 / (2.0 * stop_gap)
+        hold = np.where(v < 5.0, ACCEL2, KEEP)
+        hold = np.where(need > pr.comfort, BRAKE2, hold)
+        hold = np.where(need > pr.hard, BRAKE9, hold)
+        hold = np.where((stop_gap < 0.5) & (v < 0.5), KEEP, hold)
+        return np.where(go | committed, ACCEL2, hold).astype(np.int64)
