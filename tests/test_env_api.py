@@ -15,7 +15,13 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 import truck_lanes  # noqa: F401  (registers the envs)
 from truck_lanes.envs import ACTION_NAMES, ENV_IDS
 
-CASES = [(env_id, agent) for env_id in ENV_IDS.values() for agent in ("agent1", "agent2")]
+# The crossing has Agent2's longitudinal actions only (docs/environments.md).
+CASES = [
+    (env_id, agent)
+    for env_id in ENV_IDS.values()
+    for agent in ("agent1", "agent2")
+    if not (env_id == ENV_IDS["crossing"] and agent == "agent1")
+]
 
 
 @pytest.mark.parametrize(("env_id", "agent"), CASES)
@@ -23,7 +29,8 @@ def test_gymnasium_check_env(env_id: str, agent: str) -> None:
     # Rendering has its own tests (test_rendering.py); "human" needs a display.
     env = gym.make(env_id, agent=agent)
     gym_check_env(env.unwrapped, skip_render_check=True)
-    assert env.action_space.n == len(ACTION_NAMES[agent])
+    n_actions = 4 if env_id == ENV_IDS["crossing"] else len(ACTION_NAMES[agent])
+    assert env.action_space.n == n_actions
     assert env.observation_space.shape == (27,)
 
 
