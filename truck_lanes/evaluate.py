@@ -57,7 +57,8 @@ class EvaluateConfig:
     policy: str = "reference"
     """``reference``, ``stay``, ``random`` or a path to a trained model ``.zip``."""
     env: str | None = None
-    """``highway`` or ``overtake``; default: the model's scenario, else highway."""
+    """``highway``, ``overtake`` or ``crossing``; default: the model's scenario, else
+    highway."""
     agent: str | None = None
     """Action space of ``policy=random`` (``agent1``/``agent2``, default agent2)."""
     sim: dict[str, Any] = field(default_factory=dict)
@@ -177,17 +178,18 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     }
     pd.DataFrame([row]).to_csv(summary_path, index=False)
     ep = result.episodes
-    pd.DataFrame(
-        {
-            "seed": ep.seeds,
-            "distance": ep.distance,
-            "mean_speed": ep.mean_speed,
-            "performance_index": result.pi,
-            "collision": ep.collided,
-            "off_road": ep.off_road,
-            "near_collisions": ep.near_collisions,
-        }
-    ).to_csv(episodes_path, index=False)
+    columns = {
+        "seed": ep.seeds,
+        "distance": ep.distance,
+        "mean_speed": ep.mean_speed,
+        "performance_index": result.pi,
+        "collision": ep.collided,
+        "off_road": ep.off_road,
+        "near_collisions": ep.near_collisions,
+    }
+    if ep.forced_braking is not None:
+        columns["forced_braking"] = ep.forced_braking
+    pd.DataFrame(columns).to_csv(episodes_path, index=False)
     print(f"wrote {summary_path} and {episodes_path}")
     return result
 

@@ -2,8 +2,8 @@
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
 hyperparameters (docs/training.md). Config groups (``conf/``): ``agent`` (agent1, agent2),
-``net`` (fcnn, cnn), ``env`` (highway, overtake), ``replay`` (uniform, per; docs/training.md)
-and ``experiment`` (e.g. ``smoke``, a tiny run).
+``net`` (fcnn, cnn), ``env`` (highway, overtake, crossing), ``replay`` (uniform, per;
+docs/training.md) and ``experiment`` (e.g. ``smoke``, a tiny run).
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
 

@@ -66,11 +66,11 @@ class NetConfig:
 
 @dataclass
 class EnvConfig:
-    """The scenario (docs/environments.md): choose it with ``env=highway`` or ``env=overtake``."""
+    """The scenario (docs/environments.md): ``env=highway``, ``overtake`` or ``crossing``."""
 
     name: str = "highway"
-    """The scenario, "highway" or "overtake"; it decides the env, the evaluation and the run
-    folder."""
+    """The scenario, "highway", "overtake" or "crossing"; it decides the env, the evaluation
+    and the run folder."""
     id: str = "TruckHighway-v0"
     """Gymnasium id of the training env; must be the scenario's own id (or a custom
     "module:Id" env of that scenario)."""

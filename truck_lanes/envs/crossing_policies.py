@@ -136,19 +136,20 @@ class CrossingScriptedParams:
 
     margin: float = 2.0
     """The truck must clear the far lane this long before the next car arrives [s]."""
-    comfort: float = 1.5
-    """Braking needed to stop at the line above which it brakes at 2 m/s² [m/s²]."""
-    hard: float = 3.5
-    """... and above which it brakes at 9 m/s² [m/s²]."""
+    comfort: float = 2.0
+    """The approach keeps a stop at the line within this deceleration [m/s²]."""
 
 
 class CrossingScriptedDriver:
     """A rule on the observation alone, in the crossing's actions (Agent2's first four).
 
-    It accelerates at +2 m/s² through the crossing when every approaching car arrives,
-    at its observed speed, ``margin`` after the truck, accelerating, has cleared the
-    priority road; otherwise it brakes to stop at the stop line and waits there. Once its
-    front is on the priority road it does not stop.
+    It accelerates at +2 m/s² through the crossing once every approaching car arrives, at
+    its observed speed, ``margin`` after the truck, accelerating, has cleared the priority
+    road; it keeps to that decision (its only memory). Until then it approaches the stop
+    line with the most acceleration that still lets it stop there at 2 m/s², and waits.
+
+    Args:
+        params: thresholds; default :class:`CrossingScriptedParams`.
     """
 
     agent = "agent2"
@@ -156,9 +157,15 @@ class CrossingScriptedDriver:
     def __init__(self, params: CrossingScriptedParams | None = None) -> None:
         self.params = params or CrossingScriptedParams()
         self.name = "scripted-crossing"
+        self._sim: BatchedSim | None = None
+        self._go = np.zeros(0, dtype=bool)
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """One action per row from the observation."""
+        if sim is not self._sim:
+            # A new batch of episodes: forget the old decisions.
+            self._sim = sim
+            self._go = np.zeros(sim.batch_size, dtype=bool)
         pr = self.params
         p = sim.params
         r_obs, v_max = p.obs_range, p.scenario.ego_max_speed
@@ -178,11 +185,15 @@ class CrossingScriptedDriver:
         approaching = present & (ds + hl + hw_t > 0.0)
         arrive = np.where(approaching, (ds - hl - hw_t) / np.maximum(v_car, 0.1), np.inf)
         go = arrive.min(axis=1, initial=np.inf) >= t_clear + pr.margin
-        committed = to_road <= 0.0
-        stop_gap = np.maximum(to_road - p.crossing.stop_setback, 0.05)
-        need = v**2 / (2.0 * stop_gap)
-        hold = np.where(v < 5.0, ACCEL2, KEEP)
-        hold = np.where(need > pr.comfort, BRAKE2, hold)
-        hold = np.where(need > pr.hard, BRAKE9, hold)
-        hold = np.where((stop_gap < 0.5) & (v < 0.5), KEEP, hold)
-        return np.where(go | committed, ACCEL2, hold).astype(np.int64)
+        self._go[rows] |= go | (to_road <= 0.0)
+        # Approach: the largest acceleration after which a 2 m/s² stop still ends at the line.
+        stop_gap = to_road - p.crossing.stop_setback
+        hold = np.full(len(rows), BRAKE9, dtype=np.int64)
+        for action, a in ((BRAKE2, -2.0), (KEEP, 0.0), (ACCEL2, 2.0)):
+            v_after = np.maximum(v + a, 0.0)
+            moved = np.where(v + a >= 0.0, v + 0.5 * a, v**2 / (2.0 * max(-a, 1e-9)))
+            room = stop_gap - moved
+            ok = (room >= 0.0) & (v_after**2 <= 2.0 * pr.comfort * np.maximum(room, 0.0))
+            hold = np.where(ok, action, hold)
+        hold = np.where((v == 0.0) & (hold == BRAKE9), KEEP, hold)
+        return np.where(self._go[rows], ACCEL2, hold).astype(np.int64)
