@@ -94,7 +94,8 @@ class GapAcceptanceDriver:
 
     def __init__(self, params: GapAcceptanceParams | None = None) -> None:
         self.params = params or GapAcceptanceParams()
-        self.name = "reference"
+        default = self.params == GapAcceptanceParams()
+        self.name = "reference" if default else f"gap-{self.params.critical_gap:g}s"
 
     def accept(self, sim: CrossingSim, rows: np.ndarray) -> np.ndarray:
         """Whether each row's traffic leaves a gap the driver accepts now."""
