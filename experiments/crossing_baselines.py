@@ -20,12 +20,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from truck_lanes.envs import Policy, evaluate, make_policy
+from truck_lanes.envs import EVAL_SEED_BASE, Policy, evaluate, make_policy, make_sim_params
 from truck_lanes.envs.crossing_policies import (
     CrossingScriptedDriver,
     GapAcceptanceDriver,
     GapAcceptanceParams,
 )
+from truck_lanes.envs.evaluation import run_episodes
+from truck_lanes.sim import BatchedSim
+from truck_lanes.sim.layout import V_V
 
 CRITICAL_GAPS = (4.5, 5.5, 6.5, 8.5)
 """[s]: other critical gaps than the reference's 7.5 s; 6.5 s is the HCM's passenger car."""
@@ -54,9 +57,23 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     t0 = time.perf_counter()
-    for policy, note in drivers():
+    params = make_sim_params("crossing")
+    seeds = EVAL_SEED_BASE + np.arange(args.episodes)
+    # A second, fresh instance of each driver replays the same episodes (every driver is
+    # deterministic, random included: its generator is seeded) to count the standing time.
+    for (policy, note), (replay, _) in zip(drivers(), drivers(), strict=True):
         r = evaluate(policy, "crossing", args.episodes)
         ep = r.episodes
+        standing = np.zeros(args.episodes)
+
+        def count(
+            sim: BatchedSim, rows_: np.ndarray, actions: np.ndarray, standing: np.ndarray = standing
+        ) -> None:
+            standing[rows_] += sim.veh[rows_, 0, V_V] < 0.1
+
+        again = run_episodes(replay, params, seeds, on_decision=count)
+        assert np.array_equal(again.distance, ep.distance), "the replay differs"
+        t_ep = ep.distance / np.maximum(ep.mean_speed, 1e-9)
         rows.append(
             {
                 "policy": policy.name,
@@ -65,9 +82,13 @@ def main() -> None:
                 "collisions": int(ep.collided.sum()),
                 "performance_index": r.performance_index,
                 "mean_speed_m/s": r.mean_speed,
-                "mean_time_s": float(np.mean(ep.distance / np.maximum(ep.mean_speed, 1e-9))),
+                "mean_time_s": float(np.mean(t_ep)),
+                "max_time_s": float(np.max(t_ep)),
+                "standing_s": float(np.mean(standing)),
+                "standing_over_5s_%": 100.0 * float(np.mean(standing > 5)),
                 "near_collisions_per_episode": r.near_collisions,
                 "forced_braking_per_episode": r.forced_braking,
+                "rejections": int(ep.rejections.sum()),
             }
         )
         print(f"{policy.name}: {r.collision_free:.3f} collision-free, p̃ {r.performance_index:.3f}")
@@ -82,7 +103,10 @@ def main() -> None:
         f"--out {args.out}` ({wall:.0f} s). {args.episodes} evaluation episodes per row, the "
         "same seeds for every row; p̃ against the reference. Forced braking: decisions in "
         "which a priority car braked harder than b_safe = 4 m/s² because of the truck, per "
-        'episode. docs/environments.md, "TruckCrossing-v0", describes the drivers.',
+        "episode. Standing: decisions that ended with the truck below 0.1 m/s, per episode "
+        "(mean), and the share of episodes with more than 5. Rejections: initial states redrawn by "
+        "the rejection rule, in all episodes. docs/environments.md, "
+        '"TruckCrossing-v0", describes the drivers.',
         "",
         df.to_markdown(index=False, floatfmt=".3f"),
         "",

@@ -145,6 +145,11 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         raise ValueError(f"n_episodes={cfg.n_episodes!r} is out of range: allowed >= 1")
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     policy = build_policy(cfg.policy, scenario, cfg.agent)
+    if cfg.safety and scenario == "crossing":
+        raise UserError(
+            "safety=on is not available for env=crossing: the safety layer's checks are the "
+            "highway's and the overtaking case's (docs/safety.md)"
+        )
     if cfg.out is None:
         out = Path(cfg.out_dir)
         try:

@@ -251,3 +251,8 @@ class RunConfig:
         _positive("progress_interval_s", self.progress_interval_s)
         if self.seed < 0:
             raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.safety and self.env.name == "crossing":
+            raise ValueError(
+                "safety=on is not available for env=crossing: the safety layer's checks are "
+                "the highway's and the overtaking case's (docs/safety.md)"
+            )
