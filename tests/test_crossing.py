@@ -354,3 +354,32 @@ def test_an_action_outside_the_four_raises() -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"Discrete\(4\) of the crossing"):
         env.step(4)
+
+
+def test_the_crossing_renders_both_roads_and_the_truck() -> None:
+    from truck_lanes.envs.crossing_rendering import CROSSING_HEIGHT, CROSSING_WIDTH, ZONE
+    from truck_lanes.envs.rendering import BODY_COLORS
+
+    env = gym.make("TruckCrossing-v0", render_mode="rgb_array")
+    env.reset(seed=1)
+    far = env.render()
+    assert far.shape == (CROSSING_HEIGHT, CROSSING_WIDTH, 3) and far.dtype == np.uint8
+    # Far from the crossing the camera follows the truck: no conflict zone yet.
+    assert not np.any(np.all(far == ZONE, axis=-1))
+    for _ in range(8):
+        env.step(0)  # keep 14.5 m/s: 116 m on, the front is about 35 m before the line
+    near = env.render()
+    assert np.any(np.all(near == ZONE, axis=-1))
+    for kind in ("tractor", "trailer"):
+        assert np.any(np.all(near == BODY_COLORS[kind], axis=-1)), kind
+    env.close()
+
+
+def test_scripted_names_the_crossing_driver_and_safety_is_refused() -> None:
+    from truck_lanes.agents.config import EnvConfig, RunConfig
+    from truck_lanes.envs.baselines import ScriptedDriver
+
+    assert isinstance(make_policy("scripted", "crossing"), CrossingScriptedDriver)
+    assert isinstance(make_policy("scripted", "highway", "agent1"), ScriptedDriver)
+    with pytest.raises(ValueError, match="safety=on is not available for env=crossing"):
+        RunConfig(env=EnvConfig(name="crossing", id="TruckCrossing-v0"), safety=True)

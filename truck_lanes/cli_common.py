@@ -36,7 +36,7 @@ class UserError(Exception):
 
 
 def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
-    """``reference``, ``stay``, ``random``, or a path to a trained model ``.zip``.
+    """``reference``, ``stay``, ``random``, ``scripted``, or a path to a model ``.zip``.
 
     Raises:
         FileNotFoundError: A model path that does not exist.

@@ -55,7 +55,7 @@ class EvaluateConfig:
     """Command-line fields of ``truck_lanes.evaluate``; a typo fails at compose time."""
 
     policy: str = "reference"
-    """``reference``, ``stay``, ``random`` or a path to a trained model ``.zip``."""
+    """``reference``, ``stay``, ``random``, ``scripted`` or a path to a trained model ``.zip``."""
     env: str | None = None
     """``highway``, ``overtake`` or ``crossing``; default: the model's scenario, else
     highway."""

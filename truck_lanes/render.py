@@ -50,9 +50,9 @@ class RenderConfig:
     """Schema of the render CLI; unknown keys or wrong types fail when Hydra composes it."""
 
     env: str | None = None
-    """Scenario: ``highway`` or ``overtake``; default: the model's, else highway."""
+    """Scenario: ``highway``, ``overtake`` or ``crossing``; default: the model's, else highway."""
     policy: str = "reference"
-    """``reference``, ``stay``, ``random`` or a path to a trained model (``.zip``)."""
+    """``reference``, ``stay``, ``random``, ``scripted`` or a path to a trained model (``.zip``)."""
     agent: str | None = None
     """``agent1`` or ``agent2`` where the policy leaves it open (``random``)."""
     seed: int = 0

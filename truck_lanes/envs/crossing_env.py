@@ -185,9 +185,29 @@ class TruckCrossingEnv(TruckEnv):
             self._info(rewards),
         )
 
+    def render(self) -> np.ndarray | None:
+        """Top-down view of the crossing (``CrossingRenderer``).
+
+        Both roads, the conflict zone, the truck's two bodies, the cars and their velocity
+        arrows.
+        """
+        if self.render_mode is None:
+            return super().render()
+        from truck_lanes.envs.crossing_rendering import CrossingRenderer  # lazy: pillow
+
+        if self._renderer is None:
+            self._renderer = CrossingRenderer(
+                human=self.render_mode == "human", fps=self.metadata["render_fps"]
+            )
+        frame = self._renderer.draw(self.crossing_sim.scene(0))
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return frame
+
     def _info(self, rewards: dict[str, float] | None) -> dict[str, Any]:
         info = super()._info(rewards)
-        for key in ("off_road", "lane", "setpoint_lane"):
+        for key in ("lane", "setpoint_lane"):
             del info[key]
         info["forced_braking"] = self.crossing_sim.forced_braking(0)
         info["route"] = self.crossing_sim.route(0)

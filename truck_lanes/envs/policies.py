@@ -15,7 +15,7 @@ import numpy as np
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS
 from truck_lanes.sim.core import BatchedSim
 
-SCRIPTED = ("reference", "stay", "random")
+SCRIPTED = ("reference", "stay", "random", "scripted")
 
 
 @runtime_checkable
@@ -103,7 +103,11 @@ def reference_for(scenario: str) -> Policy:
 def make_policy(
     name: str, scenario: str = "highway", agent: str | None = None, seed: int = 0
 ) -> Policy:
-    """A scripted policy by name: ``reference``, ``stay`` or ``random``.
+    """A scripted policy by name: ``reference``, ``stay``, ``random`` or ``scripted``.
+
+    ``scripted`` is the observation-only rule of docs/baselines.md (``agent``, default
+    agent2) or, at the crossing, :class:`~truck_lanes.envs.crossing_policies
+    .CrossingScriptedDriver`.
 
     At the crossing ``stay`` is :class:`~truck_lanes.envs.crossing_policies.EmptyRoadDriver`
     (wait for an empty road), and ``random`` draws among its four actions.
@@ -119,6 +123,14 @@ def make_policy(
 
             return EmptyRoadDriver()
         return StayPolicy()
+    if name == "scripted":
+        if scenario == "crossing":
+            from truck_lanes.envs.crossing_policies import CrossingScriptedDriver
+
+            return CrossingScriptedDriver()
+        from truck_lanes.envs.baselines import ScriptedDriver
+
+        return ScriptedDriver(agent or "agent2")
     if name == "random":
         # At the crossing: Agent2's first four actions, the crossing's own.
         return RandomPolicy(agent or "agent2", seed, 4 if scenario == "crossing" else None)
