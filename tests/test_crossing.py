@@ -383,3 +383,14 @@ def test_scripted_names_the_crossing_driver_and_safety_is_refused() -> None:
     assert isinstance(make_policy("scripted", "highway", "agent1"), ScriptedDriver)
     with pytest.raises(ValueError, match="safety=on is not available for env=crossing"):
         RunConfig(env=EnvConfig(name="crossing", id="TruckCrossing-v0"), safety=True)
+
+
+def test_the_crossing_env_pickles_mid_episode() -> None:
+    import pickle
+
+    env = gym.make("TruckCrossing-v0").unwrapped
+    env.reset(seed=1)
+    env.step(0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert isinstance(clone.sim, CrossingSim)
+    assert np.array_equal(env.step(3)[0], clone.step(3)[0])

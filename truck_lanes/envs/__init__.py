@@ -3,6 +3,13 @@
 from truck_lanes import ENV_IDS
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide, episode_end
 from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
+from truck_lanes.envs.crossing_env import CROSSING_ACTIONS, CrossingRewardParams, TruckCrossingEnv
+from truck_lanes.envs.crossing_policies import (
+    CrossingScriptedDriver,
+    EmptyRoadDriver,
+    GapAcceptanceDriver,
+    GapAcceptanceParams,
+)
 from truck_lanes.envs.evaluation import (
     EVAL_SEED_BASE,
     PI_HIST_EDGES,
@@ -25,13 +32,19 @@ from truck_lanes.envs.truck_env import (
 __all__ = [
     "ACTION_NAMES",
     "AGENTS",
+    "CROSSING_ACTIONS",
     "ENV_IDS",
     "EVAL_SEED_BASE",
     "INTERVENTIONS",
     "PI_HIST_EDGES",
     "SCENARIOS",
+    "CrossingRewardParams",
+    "CrossingScriptedDriver",
+    "EmptyRoadDriver",
     "EpisodeStats",
     "EvalResult",
+    "GapAcceptanceDriver",
+    "GapAcceptanceParams",
     "LookaheadPlanner",
     "PlannerParams",
     "Policy",
@@ -40,6 +53,7 @@ __all__ = [
     "SafetyParams",
     "SafetyWrapper",
     "ScriptedDriver",
+    "TruckCrossingEnv",
     "TruckEnv",
     "TruckHighwayEnv",
     "TruckOvertakeEnv",

@@ -119,7 +119,7 @@ class TruckCrossingEnv(TruckEnv):
     - ``reward``: a :class:`CrossingRewardParams` or a dict of its fields.
 
     ## Version History
-    - 0.2 (truck_lanes 0.2.0): initial release.
+    New: the id has no earlier versions.
     """
 
     def __init__(

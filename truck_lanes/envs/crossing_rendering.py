@@ -55,7 +55,7 @@ class CrossingRenderer(Renderer):
         return min(scene.ego_x + LEAD, 0.0)
 
     @staticmethod
-    def world_to_pixel(  # type: ignore[override]
+    def world_to_pixel(
         scene: Scene, x: np.ndarray | float, y: np.ndarray | float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Frame coordinates (column, row) [px] of world points (x, y) [m]; +y is up."""
