@@ -381,8 +381,13 @@ def test_scripted_names_the_crossing_driver_and_safety_is_refused() -> None:
 
     assert isinstance(make_policy("scripted", "crossing"), CrossingScriptedDriver)
     assert isinstance(make_policy("scripted", "highway", "agent1"), ScriptedDriver)
+    from truck_lanes.agents.config import AgentConfig
+
+    crossing = EnvConfig(name="crossing", id="TruckCrossing-v0")
     with pytest.raises(ValueError, match="safety=on is not available for env=crossing"):
-        RunConfig(env=EnvConfig(name="crossing", id="TruckCrossing-v0"), safety=True)
+        RunConfig(env=crossing, safety=True)
+    with pytest.raises(ValueError, match="agent=agent1 is not allowed with env=crossing"):
+        RunConfig(env=crossing, agent=AgentConfig(name="agent1"))
 
 
 def test_the_crossing_env_pickles_mid_episode() -> None:

@@ -251,6 +251,11 @@ class RunConfig:
         _positive("progress_interval_s", self.progress_interval_s)
         if self.seed < 0:
             raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.env.name == "crossing" and self.agent.name != "agent2":
+            raise ValueError(
+                f"agent={self.agent.name} is not allowed with env=crossing: choose agent2 "
+                "(the crossing has Agent2's longitudinal actions only)"
+            )
         if self.safety and self.env.name == "crossing":
             raise ValueError(
                 "safety=on is not available for env=crossing: the safety layer's checks are "
