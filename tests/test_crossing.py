@@ -399,3 +399,16 @@ def test_the_crossing_env_pickles_mid_episode() -> None:
     clone = pickle.loads(pickle.dumps(env))
     assert isinstance(clone.sim, CrossingSim)
     assert np.array_equal(env.step(3)[0], clone.step(3)[0])
+
+
+def test_a_four_action_model_is_an_agent2_policy_on_the_crossing() -> None:
+    from stable_baselines3 import DQN
+
+    from truck_lanes.agents.policy import SB3Policy
+
+    env = gym.make("TruckCrossing-v0")
+    policy = SB3Policy(DQN("MlpPolicy", env, learning_starts=0, buffer_size=100, seed=0))
+    assert policy.agent == "agent2"
+    result = evaluate(policy, "crossing", 5)
+    assert result.n_episodes == 5
+    assert result.action_shares["left"] == result.action_shares["right"] == 0.0
