@@ -31,9 +31,9 @@ class GapAcceptanceParams:
     """Gap acceptance of the reference driver (docs/environments.md, "TruckCrossing-v0").
 
     The critical headway is the Highway Capacity Manual's (HCM 6th ed., 2016, Chapter 20,
-    TWSC intersections, Exhibit 20-11): base 6.5 s for a minor-street through movement
-    across a two-lane major street, plus the heavy-vehicle adjustment t_c,HV = 1.0 s for a
-    two-lane major street times P_HV = 1 (the truck itself is the heavy vehicle).
+    TWSC intersections, Step 4): base 6.5 s for a minor-street through movement across a
+    two-lane major street, plus the heavy-vehicle adjustment t_c,HV = 1.0 s for a major
+    street with one lane per direction times P_HV = 1 (the truck is the heavy vehicle).
     """
 
     critical_gap: float = 7.5
