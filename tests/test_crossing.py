@@ -412,3 +412,12 @@ def test_a_four_action_model_is_an_agent2_policy_on_the_crossing() -> None:
     result = evaluate(policy, "crossing", 5)
     assert result.n_episodes == 5
     assert result.action_shares["left"] == result.action_shares["right"] == 0.0
+
+
+def test_rendering_an_agent1_driver_at_the_crossing_names_the_way_out() -> None:
+    from truck_lanes.render import record_episode
+
+    with pytest.raises(ValueError, match="render policy=scripted or a model"):
+        record_episode("crossing", make_policy("reference", "crossing"))
+    frames, summary = record_episode("crossing", make_policy("scripted", "crossing"), seed=3)
+    assert len(frames) == summary.steps + 1 and not summary.collision

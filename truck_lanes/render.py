@@ -100,7 +100,7 @@ def record_episode(
     """Run one episode of ``policy`` and draw a frame before the first and after each step.
 
     Args:
-        scenario: ``"highway"`` or ``"overtake"``.
+        scenario: ``"highway"``, ``"overtake"`` or ``"crossing"``.
         policy: Any :class:`~truck_lanes.envs.policies.Policy`; its ``agent`` picks the
             action space.
         seed: Seed of ``env.reset``.
@@ -111,10 +111,15 @@ def record_episode(
         The frames (``steps + 1`` of them, each ``(H, W, 3)`` uint8) and a summary.
 
     Raises:
-        ValueError: An unknown scenario.
+        ValueError: An unknown scenario, or an Agent1 policy at the crossing.
     """
     if scenario not in ENV_IDS:
         raise ValueError(f"env={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
+    if scenario == "crossing" and policy.agent != "agent2":
+        raise ValueError(
+            f"policy {policy.name!r} drives the crossing as {policy.agent} (IDM, through the "
+            "simulator), but its env takes Agent2's actions: render policy=scripted or a model"
+        )
     kwargs: dict[str, Any] = {"sim": sim} if sim else {}
     env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array", **kwargs)
     try:
