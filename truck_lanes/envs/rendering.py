@@ -244,7 +244,9 @@ class Renderer:
             raise RuntimeError("show() needs Renderer(human=True); use draw() for frames")
         plt = self._plt
         if self._figure is None or not plt.fignum_exists(self._figure.number):
-            self._figure = plt.figure("truck_lanes", figsize=(WIDTH / 100, HEIGHT / 100), dpi=100)
+            # The frame's own size: the crossing's frames are not the road strip's.
+            size = (frame.shape[1] / 100, frame.shape[0] / 100)
+            self._figure = plt.figure("truck_lanes", figsize=size, dpi=100)
             ax = self._figure.add_axes((0.0, 0.0, 1.0, 1.0))
             ax.set_axis_off()
             self._image = ax.imshow(frame, interpolation="nearest")
