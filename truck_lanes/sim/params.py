@@ -384,7 +384,9 @@ def crossing_scenario(**overrides: Any) -> ScenarioParams:
     """The unsignalled crossing (TruckCrossing-v0): one lane, 8 priority-road cars.
 
     The truck's road is 15 m/s at most; its start and the priority road are
-    :class:`CrossingParams` (docs/environments.md, "TruckCrossing-v0").
+    :class:`CrossingParams` (docs/environments.md, "TruckCrossing-v0"). ``d_max``, ``window``,
+    ``min_gap`` and the overtaking fields are not read: the episode ends at the route's end,
+    which depends on the drawn start (``CrossingSim.route``).
     """
     base = ScenarioParams(
         kind="crossing",
