@@ -38,7 +38,7 @@ EXIT_INTERRUPTED = 130
 
 
 def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
-    """``reference``, ``stay``, ``random``, or a path to a trained model ``.zip``.
+    """``reference``, ``stay``, ``random``, ``scripted``, or a path to a model ``.zip``.
 
     Raises:
         MissingFileError: A model path that does not exist.

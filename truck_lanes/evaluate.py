@@ -53,9 +53,10 @@ class EvaluateConfig:
     """Command-line fields of ``truck_lanes.evaluate``; a typo fails at compose time."""
 
     policy: str = "reference"
-    """``reference``, ``stay``, ``random`` or a path to a trained model ``.zip``."""
+    """``reference``, ``stay``, ``random``, ``scripted`` or a path to a trained model ``.zip``."""
     env: str | None = None
-    """``highway`` or ``overtake``; default: the model's scenario, else highway."""
+    """``highway``, ``overtake`` or ``crossing``; default: the model's scenario, else
+    highway."""
     agent: str | None = None
     """Action space of ``policy=random`` (``agent1``/``agent2``, default agent2)."""
     sim: dict[str, Any] = field(default_factory=dict)
@@ -140,6 +141,11 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     check_range(cfg.seed_base >= 0, "seed_base", ">= 0 (gymnasium's seeds)", cfg.seed_base)
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     policy = build_policy(cfg.policy, scenario, cfg.agent)
+    if cfg.safety and scenario == "crossing":
+        raise UserError(
+            "safety=on is not available for env=crossing: the safety layer's checks are the "
+            "highway's and the overtaking case's (docs/safety.md)"
+        )
     if cfg.out is None:
         out = Path(cfg.out_dir)
         try:
@@ -173,17 +179,18 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     }
     pd.DataFrame([row]).to_csv(summary_path, index=False)
     ep = result.episodes
-    pd.DataFrame(
-        {
-            "seed": ep.seeds,
-            "distance": ep.distance,
-            "mean_speed": ep.mean_speed,
-            "performance_index": result.pi,
-            "collision": ep.collided,
-            "off_road": ep.off_road,
-            "near_collisions": ep.near_collisions,
-        }
-    ).to_csv(episodes_path, index=False)
+    columns = {
+        "seed": ep.seeds,
+        "distance": ep.distance,
+        "mean_speed": ep.mean_speed,
+        "performance_index": result.pi,
+        "collision": ep.collided,
+        "off_road": ep.off_road,
+        "near_collisions": ep.near_collisions,
+    }
+    if ep.forced_braking is not None:
+        columns["forced_braking"] = ep.forced_braking
+    pd.DataFrame(columns).to_csv(episodes_path, index=False)
     print(f"wrote {summary_path} and {episodes_path}")
     return result
 

@@ -48,9 +48,9 @@ class RenderConfig:
     """Schema of the render CLI; unknown keys or wrong types fail when Hydra composes it."""
 
     env: str | None = None
-    """Scenario: ``highway`` or ``overtake``; default: the model's, else highway."""
+    """Scenario: ``highway``, ``overtake`` or ``crossing``; default: the model's, else highway."""
     policy: str = "reference"
-    """``reference``, ``stay``, ``random`` or a path to a trained model (``.zip``)."""
+    """``reference``, ``stay``, ``random``, ``scripted`` or a path to a trained model (``.zip``)."""
     agent: str | None = None
     """``agent1`` or ``agent2`` where the policy leaves it open (``random``)."""
     seed: int = 0
@@ -96,7 +96,7 @@ def record_episode(
     """Run one episode of ``policy`` and draw a frame before the first and after each step.
 
     Args:
-        scenario: ``"highway"`` or ``"overtake"``.
+        scenario: ``"highway"``, ``"overtake"`` or ``"crossing"``.
         policy: Any :class:`~truck_lanes.envs.policies.Policy`; its ``agent`` picks the
             action space.
         seed: Seed of ``env.reset``.
@@ -107,9 +107,14 @@ def record_episode(
         The frames (``steps + 1`` of them, each ``(H, W, 3)`` uint8) and a summary.
 
     Raises:
-        ParamError: An unknown scenario.
+        ParamError: An unknown scenario, or an Agent1 policy at the crossing.
     """
     check_choice("env", scenario, SCENARIOS)
+    if scenario == "crossing" and policy.agent != "agent2":
+        raise ParamError(
+            f"policy {policy.name!r} drives the crossing as {policy.agent} (IDM, through the "
+            "simulator), but its env takes Agent2's actions: render policy=scripted or a model"
+        )
     kwargs: dict[str, Any] = {"sim": sim} if sim else {}
     env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array", **kwargs)
     try:

@@ -70,11 +70,11 @@ class NetConfig:
 
 @dataclass
 class EnvConfig:
-    """The scenario (docs/environments.md): choose it with ``env=highway`` or ``env=overtake``."""
+    """The scenario (docs/environments.md): ``env=highway``, ``overtake`` or ``crossing``."""
 
     name: str = "highway"
-    """The scenario, "highway" or "overtake"; it decides the env, the evaluation and the run
-    folder."""
+    """The scenario, "highway", "overtake" or "crossing"; it decides the env, the evaluation and
+    the run folder."""
     id: str | None = None
     """Gymnasium id of the training env; None (the default) is the scenario's own id
     (``truck_lanes.ENV_IDS``); a custom "module:Id" env of that scenario may be given."""
@@ -266,3 +266,14 @@ class RunConfig:
         _positive("torch_threads", self.torch_threads)
         _positive("progress_interval_s", self.progress_interval_s)
         _positive("seed", self.seed, zero_ok=True)
+        if self.env.name == "crossing":
+            if self.agent.name != "agent2":
+                raise ParamError(
+                    f"agent={self.agent.name} is not allowed with env=crossing: choose agent2 "
+                    "(the crossing has Agent2's longitudinal actions only)"
+                )
+            if self.safety:
+                raise ParamError(
+                    "safety=on is not available for env=crossing: the safety layer's checks are "
+                    "the highway's and the overtaking case's (docs/safety.md)"
+                )

@@ -16,7 +16,7 @@ from truck_lanes.envs.actions import ACTION_NAMES, AGENTS
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.validation import ParamError, check_choice
 
-SCRIPTED = ("reference", "stay", "random")
+SCRIPTED = ("reference", "stay", "random", "scripted")
 
 
 @runtime_checkable
@@ -72,13 +72,14 @@ class RandomPolicy:
     Args:
         agent: ``"agent1"`` or ``"agent2"``.
         seed: Seed of the policy's generator.
+        n_actions: Draw among the first ``n_actions`` actions only; None: all of them.
     """
 
-    def __init__(self, agent: str = "agent2", seed: int = 0) -> None:
+    def __init__(self, agent: str = "agent2", seed: int = 0, n_actions: int | None = None) -> None:
         check_choice("agent", agent, AGENTS)
         self.agent = agent
         self.name = f"random-{agent}"
-        self._n = len(ACTION_NAMES[agent])
+        self._n = n_actions or len(ACTION_NAMES[agent])
         self._rng = np.random.default_rng(seed)
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
@@ -86,15 +87,30 @@ class RandomPolicy:
         return self._rng.integers(0, self._n, size=len(rows))
 
 
-def reference_for(scenario: str) -> ReferencePolicy:
-    """The paper's reference of a scenario: IDM+MOBIL on the highway, IDM when overtaking."""
+def reference_for(scenario: str) -> Policy:
+    """The paper's reference of a scenario.
+
+    IDM+MOBIL on the highway, IDM when overtaking, and at the crossing IDM with the HCM's
+    gap acceptance (:class:`~truck_lanes.envs.crossing_policies.GapAcceptanceDriver`).
+    """
+    if scenario == "crossing":
+        from truck_lanes.envs.crossing_policies import GapAcceptanceDriver
+
+        return GapAcceptanceDriver()
     return ReferencePolicy(lane_changes=scenario == "highway")
 
 
 def make_policy(
     name: str, scenario: str = "highway", agent: str | None = None, seed: int = 0
 ) -> Policy:
-    """A scripted policy by name: ``reference``, ``stay`` or ``random``.
+    """A scripted policy by name: ``reference``, ``stay``, ``random`` or ``scripted``.
+
+    ``scripted`` is the observation-only rule of docs/baselines.md (``agent``, default
+    agent2) or, at the crossing, :class:`~truck_lanes.envs.crossing_policies
+    .CrossingScriptedDriver`.
+
+    At the crossing ``stay`` is :class:`~truck_lanes.envs.crossing_policies.EmptyRoadDriver`
+    (wait for an empty road), and ``random`` draws among its four actions.
 
     Raises:
         ParamError: an unknown name, naming the allowed ones.
@@ -102,9 +118,22 @@ def make_policy(
     if name == "reference":
         return reference_for(scenario)
     if name == "stay":
+        if scenario == "crossing":
+            from truck_lanes.envs.crossing_policies import EmptyRoadDriver
+
+            return EmptyRoadDriver()
         return StayPolicy()
+    if name == "scripted":
+        if scenario == "crossing":
+            from truck_lanes.envs.crossing_policies import CrossingScriptedDriver
+
+            return CrossingScriptedDriver()
+        from truck_lanes.envs.baselines import ScriptedDriver
+
+        return ScriptedDriver(agent or "agent2")
     if name == "random":
-        return RandomPolicy(agent or "agent2", seed)
+        # At the crossing: Agent2's first four actions, the crossing's own.
+        return RandomPolicy(agent or "agent2", seed, 4 if scenario == "crossing" else None)
     raise ParamError(
         f"policy={name!r} is not allowed: choose one of {', '.join(SCRIPTED)} "
         "or a path to a trained model (.zip)"
