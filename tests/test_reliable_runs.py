@@ -28,14 +28,9 @@ import pytest
 import torch
 from stable_baselines3 import DQN
 
-from truck_lanes.agents.checkpoints import (
-    ResumePoint,
-    RunRefused,
-    read_model_env_spec,
-    snapshot,
-    write_checkpoint_record,
-)
+from truck_lanes.agents.checkpoints import ResumePoint, write_checkpoint_record
 from truck_lanes.agents.config import RunConfig
+from truck_lanes.agents.run_dir import RunRefused, read_model_env_spec, snapshot
 from truck_lanes.agents.training import train_run
 
 REPO = Path(__file__).resolve().parent.parent

@@ -23,6 +23,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from truck_lanes.envs import SCENARIOS
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
 
 EXIT_USER_ERROR = 2
@@ -177,7 +178,8 @@ def is_user_error(exc: BaseException) -> bool:
             | OmegaConfBaseException
             | HydraException,
         )
-        or type(exc).__name__ == "RunRefused"
+        # By name, so that this module does not import torch and SB3; subclasses count.
+        or any(c.__name__ == "RunRefused" for c in type(exc).__mro__)
     )
 
 
@@ -300,29 +302,35 @@ def resolve_env(
     """The scenario and sim overrides to run ``policy`` on, by default its training env.
 
     For a model, the env it was trained on comes from the model zip, else ``run.json`` or
-    ``.hydra/config.yaml`` beside it; ``env=`` and ``sim=`` apply on top. A change to what
+    ``.hydra/config.yaml`` beside it; ``env=`` and ``sim=`` apply on top. A model that
+    records none of them needs ``env=``. A change to what
     the network sees (:data:`VIEW_FIELDS`) is refused, with the difference named, unless
     ``force``; another ``agent`` is always refused (the network has its action count).
 
     Raises:
-        UserError: such a change without ``force``, or another agent.
+        UserError: such a change without ``force``, another agent, or a model without a
+            recorded env and no ``env=``.
     """
     over = plain(sim) or {}
     if not isinstance(over, dict):
         raise UserError(f"sim={over!r} must be a mapping of SimParams fields, e.g. {{dt: 0.05}}")
     if not is_model_path(policy):
         return env or "highway", over
-    from truck_lanes.agents.checkpoints import model_env_spec  # lazy: torch, SB3
+    from truck_lanes.agents.run_dir import model_env_spec  # lazy: torch, SB3
 
     found = model_env_spec(Path(policy))
     if found is None:
         if not Path(policy).is_file():
             raise FileNotFoundError(f"policy checkpoint not found: {policy}")
-        printer(
-            f"note: {policy} does not record its training env (no spec in the zip, no "
-            "run.json or .hydra/config.yaml beside it); using the defaults"
-        )
-        return env or "highway", over
+        if env is None:
+            # Guessing the highway would evaluate an overtaking model on the wrong road.
+            raise UserError(
+                f"{policy} does not record its training env (no spec in the zip, no run.json "
+                f"or .hydra/config.yaml beside it): name it with env= (one of "
+                f"{', '.join(SCENARIOS)})"
+            )
+        printer(f"note: {policy} does not record its training env; using env={env}")
+        return env, over
     spec, source = found
     if agent is not None and agent != spec.agent:
         raise UserError(

@@ -23,19 +23,17 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from truck_lanes.agents.checkpoints import (
+from truck_lanes.agents.checkpoints import ResumePoint, checkpoint_name, save_checkpoint
+from truck_lanes.agents.policy import SB3Policy
+from truck_lanes.agents.run_dir import (
     BEST_MODEL_FILE,
     EVAL_CSV,
     FINAL_MODEL_FILE,
     REPLAY_BUFFER_FILE,
-    ResumePoint,
     append_evaluation,
-    checkpoint_name,
     read_evaluations,
-    save_checkpoint,
     truncate_evaluations,
 )
-from truck_lanes.agents.policy import SB3Policy
 from truck_lanes.envs.evaluation import EvalResult, evaluate
 
 log = logging.getLogger(__name__)
@@ -301,42 +299,51 @@ def format_duration(seconds: float) -> str:
 
 
 class TrainingInterrupted(Exception):
-    """Raised between two env steps after a Ctrl-C, so that the run can checkpoint."""
+    """Raised between two env steps after Ctrl-C or SIGTERM, so that the run can checkpoint."""
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""Ctrl-C, and what ``timeout``, ``kill`` and schedulers (SLURM's pre-emption) send."""
 
 
 class InterruptCallback(BaseCallback):
-    """Catches the first Ctrl-C (SIGINT) and stops training at the next complete step.
+    """Catches the first Ctrl-C (SIGINT) or SIGTERM and stops at the next complete step.
 
     SB3 stores a step's transition and trains after ``on_step``; the start of the next
     rollout is the first point where step N is complete, so the stop happens there, and
-    ``train_run`` saves a checkpoint that resumes exactly. A second Ctrl-C stops at once
+    ``train_run`` saves a checkpoint that resumes exactly. A second signal stops at once
     (KeyboardInterrupt, no checkpoint).
     """
 
     def __init__(self) -> None:
         super().__init__()
         self.requested = False
-        self._previous: Any = None
+        self.signal_name: str | None = None
+        """``"SIGINT"`` or ``"SIGTERM"``: the signal that asked for the stop."""
+        self._previous: dict[int, Any] = {}
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
+        self.signal_name = signal.Signals(signum).name
 
     def _on_training_start(self) -> None:
-        try:
-            self._previous = signal.signal(signal.SIGINT, self._handler)
-        except ValueError:  # not the main thread: leave Ctrl-C alone
-            self._previous = None
+        for sig in STOP_SIGNALS:
+            try:
+                self._previous[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread: leave the signals alone
+                break
 
     def _on_training_end(self) -> None:
         self.restore()
 
     def restore(self) -> None:
-        """Put the previous SIGINT handler back."""
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        """Put the previous handlers back."""
+        for sig, previous in self._previous.items():
+            if previous is not None:  # None: a handler not set from Python
+                signal.signal(sig, previous)
+        self._previous = {}
 
     def _on_step(self) -> bool:
         return True

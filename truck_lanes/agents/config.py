@@ -1,5 +1,8 @@
 """Schemas of a training run, as plain dataclasses (docs/training.md; no Hydra import here).
 
+:func:`config_differences` says how two configs of a run differ (the resume check,
+docs/runs.md).
+
 ``truck_lanes.run`` registers :class:`RunConfig` in Hydra's ConfigStore, so a typo or a value
 of the wrong type in any override fails when the config is composed. The checks that types
 cannot express (allowed names, ranges) run in ``__post_init__``, which
@@ -10,6 +13,7 @@ The defaults are the paper's (Table II of Hoel et al. 2018, docs/training.md).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -251,3 +255,45 @@ class RunConfig:
         _positive("progress_interval_s", self.progress_interval_s)
         if self.seed < 0:
             raise ValueError(f"seed={self.seed} must be >= 0")
+
+
+# --------------------------------------------------------------------------- differences
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``; lists and scalars are leaves."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = dict(value) if isinstance(value, Mapping) else value
+    return out
+
+
+def config_differences(
+    old: Mapping[str, Any],
+    new: Mapping[str, Any],
+    defaults: Mapping[str, Any],
+    ignore: tuple[str, ...] = (),
+) -> list[str]:
+    """``key: old -> new`` for each flattened key whose value differs.
+
+    A key missing on one side takes its value from ``defaults`` (so a config written before a
+    field existed matches one that leaves the field at its default). Keys equal to an entry
+    of ``ignore``, or below one, are not compared.
+    """
+    a, b, d = flatten(old), flatten(new), flatten(defaults)
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if any(key == i or key.startswith(i + ".") for i in ignore):
+            continue
+        va, vb = a.get(key, d.get(key)), b.get(key, d.get(key))
+        if isinstance(va, int | float) and isinstance(vb, int | float):
+            if float(va) == float(vb):
+                continue
+        elif va == vb:
+            continue
+        out.append(f"{key}: {va!r} -> {vb!r}")
+    return out

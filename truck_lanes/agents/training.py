@@ -7,6 +7,7 @@ tests and scripts can use them without composing a config.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import subprocess
 import time
@@ -29,27 +30,30 @@ from truck_lanes.agents.callbacks import (
     format_duration,
 )
 from truck_lanes.agents.checkpoints import (
+    ResumePoint,
+    find_resume_point,
+    load_checkpoint,
+    save_checkpoint,
+)
+from truck_lanes.agents.config import RunConfig, config_differences
+from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
+from truck_lanes.agents.networks import net_policy_kwargs
+from truck_lanes.agents.per import PrioritizedReplayBuffer
+from truck_lanes.agents.run_dir import (
     CHECKPOINT_FILE,
     ENV_SPEC_ATTR,
     EVAL_CSV,
     FINAL_MODEL_FILE,
+    HYDRA_CONFIG,
     RUN_JSON,
     EnvSpec,
-    ResumePoint,
     RunLock,
     RunRecord,
     RunRefused,
-    config_differences,
-    find_resume_point,
-    load_checkpoint,
-    save_checkpoint,
+    RunWriteFailed,
     save_model_atomic,
     truncate_evaluations,
 )
-from truck_lanes.agents.config import RunConfig
-from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
-from truck_lanes.agents.networks import net_policy_kwargs
-from truck_lanes.agents.per import PrioritizedReplayBuffer
 from truck_lanes.agents.vec_env import wrap_single_env
 
 log = logging.getLogger(__name__)
@@ -267,8 +271,7 @@ RESUME_MAY_CHANGE = (
 """Keys a resume may change: how this process runs, and how far the run goes. Every other
 difference between the run's recorded config and the new one refuses the resume."""
 
-CONFIG_RECORD = Path(".hydra") / "config.yaml"
-"""The run's config, as Hydra writes it (``train_run`` writes it too, without Hydra)."""
+CONFIG_RECORD = HYDRA_CONFIG
 
 
 def config_tree(cfg: RunConfig) -> dict[str, Any]:
@@ -368,7 +371,8 @@ def train_run(
 
     Raises:
         RunRefused: ``run_dir`` already holds a run and ``cfg.resume`` is false; a resume
-            with a changed config; another process uses ``run_dir``.
+            with a changed config; another process uses ``run_dir``; a file of the run
+            cannot be written (naming it, and the command that resumes).
         ValueError: an unusable ``cfg.device``.
         KeyboardInterrupt: after Ctrl-C, once the checkpoint is saved.
     """
@@ -517,6 +521,7 @@ def _train(
         f"training {cfg.agent.name}-{cfg.net.name} on {cfg.env.name}, seed {cfg.seed}: "
         f"{remaining:,} of {total:,} steps to go; run dir {run_dir}; {code_version()}"
     )
+    continue_with = resume_command or "the same command with resume=true"
     try:
         model.learn(
             total_timesteps=remaining,
@@ -524,6 +529,7 @@ def _train(
             log_interval=LOG_INTERVAL_EPISODES,
             reset_num_timesteps=point is None,
         )
+        save_model_atomic(model, run_dir / FINAL_MODEL_FILE)
     except TrainingInterrupted:
         p = save_checkpoint(run_dir, model, save_replay_buffer=cfg.eval.save_replay_buffer)
         interrupt_cb.restore()
@@ -533,17 +539,26 @@ def _train(
         logger.close()
         env.close()
         out(
-            f"interrupted at step {p.timesteps:,}: saved {p.model_path.name}; continue with: "
-            + (resume_command or "the same command with resume=true")
+            f"interrupted ({interrupt_cb.signal_name}) at step {p.timesteps:,}: saved "
+            f"{p.model_path.name}; continue with: {continue_with}"
         )
         raise KeyboardInterrupt from None
+    except RunWriteFailed as exc:
+        # The files written before stay valid: checkpoint.json still names the last whole
+        # checkpoint, from which resume=true continues.
+        with contextlib.suppress(Exception):
+            logger.close()
+        env.close()
+        raise RunRefused(f"{exc}: {continue_with}") from exc
     finally:
         interrupt_cb.restore()
-    save_model_atomic(model, run_dir / FINAL_MODEL_FILE)
     record.done_timesteps = model.num_timesteps
     record.status = "finished"
     record.wall_time_s = wall_before + time.perf_counter() - t0
-    record.write(run_dir)
+    try:
+        record.write(run_dir)
+    except RunWriteFailed as exc:
+        raise RunRefused(f"{exc}: {continue_with}") from exc
     logger.close()
     env.close()
     last = eval_cb.last
