@@ -1,7 +1,9 @@
-"""The archived envs 0.1 runs stay reproducible with their explicit 0.1 options."""
+"""The archived envs 0.1 runs stay reproducible with their explicit 0.1 options, and every
+committed model carries the env spec of its run."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -9,10 +11,13 @@ import pytest
 import torch as th
 import yaml
 
+from experiments.stamp_env_spec import rewrite_data, stamp, stamp_all
 from truck_lanes.agents.policy import load_policy
+from truck_lanes.agents.run_dir import ENV_SPEC_ATTR, EnvSpec, read_model_env_spec
 from truck_lanes.envs.evaluation import evaluate
 
-ARCHIVE = Path(__file__).resolve().parent.parent / "results" / "archive" / "v0.1" / "runs"
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+ARCHIVE = RESULTS / "archive" / "v0.1" / "runs"
 ARCHIVE_CPU_CAPABILITY = "AVX512"
 """``torch.backends.cpu.get_cpu_capability()`` of the machine that made the archive."""
 
@@ -32,3 +37,28 @@ def test_an_archived_model_evaluates_to_its_committed_final_row(run: str) -> Non
     same_cpu = th.backends.cpu.get_cpu_capability() == ARCHIVE_CPU_CAPABILITY
     tolerance = 1e-12 if same_cpu else 1e-4
     assert result.performance_index == pytest.approx(last["performance_index"], abs=tolerance)
+
+
+def test_every_committed_model_carries_the_env_spec_of_its_run_record() -> None:
+    lines = stamp_all([RESULTS], check=True)
+    assert len(lines) == len(list(RESULTS.rglob("*.zip"))) > 0
+    assert all(ln.startswith("ok") for ln in lines), [ln for ln in lines if "ok" not in ln]
+
+
+def test_stamping_rewrites_only_the_data_member(tmp_path: Path) -> None:
+    committed = ARCHIVE / "overtake/agent2-cnn/seed1"
+    run = tmp_path / "run"
+    shutil.copytree(committed, run)
+    model = run / "final_model.zip"
+    rewrite_data(model, lambda data: {k: v for k, v in data.items() if k != ENV_SPEC_ATTR})
+    assert read_model_env_spec(model) is None
+    assert stamp_all([tmp_path]) == [f"stamped   {model} from {run / '.hydra' / 'config.yaml'}"]
+    # The weights, the optimizer state, every member's date: the same bytes as committed.
+    assert model.read_bytes() == (committed / "final_model.zip").read_bytes()
+    spec = read_model_env_spec(model)
+    assert spec is not None and (spec.env_id, spec.scenario) == ("TruckOvertake-v0", "overtake")
+    assert spec.sim == {"obs_lane_flags": "front_axle", "obs_distance": 200.0}
+    # A zip whose spec contradicts its run's record is reported, not overwritten.
+    stamp(model, EnvSpec("TruckHighway-v0", "highway", "agent2"))
+    (line,) = stamp_all([tmp_path])
+    assert line.startswith("DIFFERS") and read_model_env_spec(model).scenario == "highway"

@@ -39,7 +39,9 @@ def test_trained_model_zip_is_evaluated_like_any_policy(tmp_path: Path) -> None:
     path = tmp_path / "model.zip"
     model.save(path)
     result = run(
-        EvaluateConfig(policy=str(path), n_episodes=20, out_dir=str(tmp_path), progress=False)
+        EvaluateConfig(
+            policy=str(path), env="highway", n_episodes=20, out_dir=str(tmp_path), progress=False
+        )
     )
     direct = evaluate(SB3Policy(model), "highway", 20)
     assert result.agent == "agent2"

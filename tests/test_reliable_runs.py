@@ -1,5 +1,6 @@
 """Reliable runs (docs/runs.md): run.json, resume refusals, the lock, damaged checkpoints,
-Ctrl-C, one-line user errors, and evaluate/render on the model's own env.
+Ctrl-C and SIGTERM, a full disk, one-line user errors, and evaluate/render on the model's
+own env.
 
 Each test drives the real CLI (a subprocess) or ``train_run`` as a user would, and asserts
 the error text, the exit status and the files left behind. The trainings are tiny (a few
@@ -9,6 +10,7 @@ hundred steps, uncompiled updates) so the file stays fast.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib
 import io
 import json
@@ -28,6 +30,7 @@ import pytest
 import torch
 from stable_baselines3 import DQN
 
+from truck_lanes.agents import DoubleDQN
 from truck_lanes.agents.checkpoints import ResumePoint, write_checkpoint_record
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.run_dir import RunRefused, read_model_env_spec, snapshot
@@ -167,7 +170,7 @@ def test_archived_model_is_evaluated_with_its_01_observation(tmp_path) -> None:
 
     res = cli("evaluate", f"policy={ARCHIVE_MODEL}", "n_episodes=40", f"out_dir={tmp_path}")
     assert res.returncode == 0, res.stderr[-2000:]
-    assert "'obs_lane_flags': 'front_axle'" in res.stdout and ".hydra/config.yaml" in res.stdout
+    assert "'obs_lane_flags': 'front_axle'" in res.stdout and "from the model zip" in res.stdout
     (summary,) = tmp_path.glob("eval_highway_agent2-cnn_seed0_final_model_highway.csv")
     import pandas as pd
 
@@ -182,6 +185,38 @@ def test_archived_model_reproduces_its_last_evaluation_row(tmp_path) -> None:
     res = cli("evaluate", f"policy={ARCHIVE_MODEL}", f"out_dir={tmp_path}", timeout=600)
     assert res.returncode == 0
     assert "99.20 %" in res.stdout and "1.0771" in res.stdout
+
+
+OVERTAKE_MODEL = REPO / "results/runs/overtake/agent2-cnn/seed0/final_model.zip"
+
+
+def test_a_model_moved_out_of_its_run_folder_keeps_its_env(tmp_path) -> None:
+    moved = tmp_path / "model.zip"
+    shutil.copyfile(OVERTAKE_MODEL, moved)
+    out = tmp_path / "moved.csv"
+    res = cli("evaluate", f"policy={moved}", "n_episodes=3", f"out={out}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "overtake (TruckOvertake-v0), agent2" in res.stdout
+    assert "from the model zip" in res.stdout
+    assert out.read_text().splitlines()[1].split(",")[1] == "overtake"  # the env column
+
+
+def test_a_model_without_a_recorded_env_needs_env(tmp_path) -> None:
+    from experiments.stamp_env_spec import rewrite_data
+
+    bare = tmp_path / "model.zip"
+    shutil.copyfile(OVERTAKE_MODEL, bare)
+    rewrite_data(bare, lambda data: {k: v for k, v in data.items() if k != "truck_lanes_env"})
+    assert read_model_env_spec(bare) is None
+    out = f"out={tmp_path / 'bare.csv'}"
+    res = cli("evaluate", f"policy={bare}", "n_episodes=3", out)
+    one_line_error(res, "does not record its training env", "env=", "highway, overtake")
+    assert not any(tmp_path.glob("*.csv"))
+    res = cli("render", f"policy={bare}", f"out={tmp_path / 'ep.gif'}")
+    one_line_error(res, "does not record its training env", "env=")
+    ok = cli("evaluate", f"policy={bare}", "env=overtake", "n_episodes=3", out)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "using env=overtake" in ok.stdout
 
 
 # --------------------------------------------------------------------------- item 2
@@ -282,7 +317,74 @@ def test_damaged_checkpoint_is_named_and_the_previous_one_used(tmp_path) -> None
     text = "\n".join(lines)
     assert f"checkpoint {damaged} is damaged" in text
     assert "falling back to model_300.zip (step 300)" in text
-    assert "EMPTY replay buffer" in text
+    # The run did save a buffer: the note says whose it is, not that there is none.
+    assert "EMPTY replay buffer (replay_buffer.pkl belongs to step 600, whose model is " in text
+    assert "saved none" not in text
+    assert summary.resumed_from == 300 and summary.timesteps == 900
+    steps = [int(r.split(",")[0]) for r in (tmp_path / "evaluations.csv").read_text().split()[1:]]
+    assert steps == [300, 600, 900]
+
+
+def test_a_run_without_checkpoint_json_resumes_from_its_newest_model(tmp_path) -> None:
+    train_run(tiny_cfg(600), tmp_path)
+    (tmp_path / "checkpoint.json").unlink()  # as a run made before the record
+    cfg = tiny_cfg(900)
+    cfg.resume = True
+    lines: list[str] = []
+    summary = train_run(cfg, tmp_path, printer=lines.append)
+    assert summary.resumed_from == 600 and summary.timesteps == 900
+    assert not any("EMPTY" in s for s in lines)  # the buffer saved at step 600 was used
+    (line,) = [s for s in lines if "resuming from model_600.zip" in s]
+    assert int(line.split(", ")[1].split()[0].replace(",", "")) > 500, line  # transitions
+
+
+def _full_disk(monkeypatch, target: str) -> None:
+    """Make the second write of ``target`` fail half-way with ENOSPC, as a full disk does."""
+    full = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    if target == "model_600.zip":
+        real_save = DoubleDQN.save
+
+        def save(self, path, *args, **kwargs):
+            if "model_600" in str(path):
+                Path(path).write_bytes(b"PK\x03\x04 the first bytes of a zip")
+                raise full
+            return real_save(self, path, *args, **kwargs)
+
+        monkeypatch.setattr(DoubleDQN, "save", save)
+        return
+    real_fsync, seen = os.fsync, []
+
+    def fsync(fd: int) -> None:
+        # The data is in the file (written, flushed) when fsync reports the full disk.
+        if Path(os.readlink(f"/proc/self/fd/{fd}")).name.startswith(target):
+            seen.append(fd)
+            if len(seen) == 2:
+                raise full
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="reads /proc/self/fd")
+@pytest.mark.parametrize("target", ["model_600.zip", "replay_buffer.pkl", "evaluations.csv"])
+def test_a_full_disk_names_the_file_leaves_nothing_partial_and_the_run_resumes(
+    target, tmp_path, monkeypatch
+) -> None:
+    _full_disk(monkeypatch, target)
+    with pytest.raises(RunRefused) as info:
+        train_run(tiny_cfg(600), tmp_path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert f"cannot write {tmp_path / target} (No space left on device)" in message
+    assert "free space on the disk" in message and "resume=true" in message
+    assert not [p.name for p in tmp_path.iterdir() if ".tmp" in p.name]
+    assert not (tmp_path / "run.lock").exists()
+    rows = (tmp_path / "evaluations.csv").read_text()
+    assert rows.endswith("\n") and all(len(r.split(",")) > 5 for r in rows.split())
+    monkeypatch.undo()
+    cfg = tiny_cfg(900)
+    cfg.resume = True
+    summary = train_run(cfg, tmp_path, printer=lambda line: None)
     assert summary.resumed_from == 300 and summary.timesteps == 900
     steps = [int(r.split(",")[0]) for r in (tmp_path / "evaluations.csv").read_text().split()[1:]]
     assert steps == [300, 600, 900]
@@ -361,6 +463,33 @@ def test_ctrl_c_saves_a_checkpoint_and_prints_the_resume_command(tmp_path) -> No
     res = cli("run", *[w for w in words if not w.startswith("train.total_timesteps")], total)
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"resuming from model_{n}.zip" in res.stdout + res.stderr
+
+
+def test_sigterm_checkpoints_like_ctrl_c(tmp_path) -> None:
+    run = tmp_path / "run"
+    args = [*TINY, "train.total_timesteps=100000", f"hydra.run.dir={run}"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "truck_lanes.run", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (run / "checkpoint.json").exists():
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)  # what timeout(1) and SLURM's pre-emption send
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out[-2000:]
+    assert "Traceback" not in out
+    record = json.loads((run / "run.json").read_text())
+    assert record["status"] == "interrupted"
+    n = record["done_timesteps"]
+    assert (run / f"model_{n}.zip").is_file()
+    assert json.loads((run / "checkpoint.json").read_text())["timesteps"] == n
+    (line,) = [ln for ln in out.splitlines() if "continue with" in ln]
+    assert f"interrupted (SIGTERM) at step {n:,}" in line
+    assert line.endswith("resume=true") and f"hydra.run.dir={run}" in line
 
 
 @pytest.mark.parametrize(

@@ -11,8 +11,8 @@ Outputs go to Hydra's run directory, ``outputs/<env>/<agent>-<net>/seed<k>/`` (m
 ``multirun/<experiment_name>/<env>/<agent>-<net>/seed<k>/``): ``tb/`` (TensorBoard),
 ``evaluations.csv``, ``model_<steps>.zip``, ``best_model.zip``, ``final_model.zip`` and
 ``replay_buffer.pkl``, ``checkpoint.json`` and ``run.json`` (docs/runs.md).
-``resume=true`` continues a killed or interrupted run from its last checkpoint; Ctrl-C saves
-one and prints the command. A user error prints one line and exits with status 2
+``resume=true`` continues a killed or interrupted run from its last checkpoint; Ctrl-C or
+SIGTERM saves one and prints the command. A user error prints one line and exits with status 2
 (``--debug`` shows the trace).
 """
 

@@ -5,7 +5,8 @@ evaluation seeds (docs/training.md) through :func:`truck_lanes.envs.evaluation.e
 the results under ``eval/…`` to TensorBoard, appends a row to ``evaluations.csv`` and writes
 a checkpoint through :mod:`truck_lanes.agents.checkpoints`, which owns the protocol
 (docs/runs.md). The last step of a run is always evaluated, also when it is no multiple of
-``eval_freq``. :class:`InterruptCallback` turns a Ctrl-C into a clean stop between two steps.
+``eval_freq``. :class:`InterruptCallback` turns a Ctrl-C or a SIGTERM into a clean stop between two
+steps.
 """
 
 from __future__ import annotations

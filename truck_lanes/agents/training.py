@@ -364,7 +364,8 @@ def train_run(
         run_dir: where TensorBoard logs, checkpoints and ``evaluations.csv`` go.
         printer: where progress lines go (default: this module's logger).
         on_accept: called once the run directory is accepted, before anything is written.
-        resume_command: the command line that continues this run, printed after Ctrl-C.
+        resume_command: the command line that continues this run, printed after Ctrl-C,
+            SIGTERM or a failed write.
 
     Returns:
         The run's summary.
@@ -374,7 +375,7 @@ def train_run(
             with a changed config; another process uses ``run_dir``; a file of the run
             cannot be written (naming it, and the command that resumes).
         ValueError: an unusable ``cfg.device``.
-        KeyboardInterrupt: after Ctrl-C, once the checkpoint is saved.
+        KeyboardInterrupt: after Ctrl-C or SIGTERM, once the checkpoint is saved.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
