@@ -390,6 +390,22 @@ def test_a_full_disk_names_the_file_leaves_nothing_partial_and_the_run_resumes(
     assert steps == [300, 600, 900]
 
 
+def test_an_unwritable_folder_names_the_file_and_the_fix(tmp_path, monkeypatch) -> None:
+    from truck_lanes.agents.run_dir import write_json_atomic
+
+    def refuse(src, dst):  # the folder became read-only after the temporary file was written
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(src))
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(RunRefused) as info:
+        write_json_atomic(tmp_path / "run.json", {"status": "running"})
+    assert str(info.value) == (
+        f"cannot write {tmp_path / 'run.json'} (Permission denied): make {tmp_path} writable, "
+        "then resume the run"
+    )
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its temporary copy
+
+
 def test_lock_stops_a_second_run_and_a_stale_lock_is_taken_over(cli_run, tmp_path) -> None:
     run = copy_run(cli_run, tmp_path)
     alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
