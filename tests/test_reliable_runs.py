@@ -370,23 +370,23 @@ def _full_disk(monkeypatch, target: str) -> None:
 def test_a_full_disk_names_the_file_leaves_nothing_partial_and_the_run_resumes(
     target, tmp_path, monkeypatch
 ) -> None:
+    """Through the command line: one line, status 2, the command that resumes."""
     _full_disk(monkeypatch, target)
-    with pytest.raises(RunRefused) as info:
-        train_run(tiny_cfg(600), tmp_path)
-    message = str(info.value)
-    assert "\n" not in message
-    assert f"cannot write {tmp_path / target} (No space left on device)" in message
-    assert "free space on the disk" in message and "resume=true" in message
-    assert not [p.name for p in tmp_path.iterdir() if ".tmp" in p.name]
-    assert not (tmp_path / "run.lock").exists()
-    rows = (tmp_path / "evaluations.csv").read_text()
+    run = tmp_path / "run"
+    res = cli("run", *TINY, f"hydra.run.dir={run}")
+    line = one_line_error(
+        res, f"cannot write {run / target} (No space left on device): free space on the disk"
+    )
+    assert line.count("cannot write") == 1 and line.endswith(f"hydra.run.dir={run} resume=true")
+    assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
+    assert not (run / "run.lock").exists()
+    rows = (run / "evaluations.csv").read_text()
     assert rows.endswith("\n") and all(len(r.split(",")) > 5 for r in rows.split())
     monkeypatch.undo()
-    cfg = tiny_cfg(900)
-    cfg.resume = True
-    summary = train_run(cfg, tmp_path, printer=lambda line: None)
-    assert summary.resumed_from == 300 and summary.timesteps == 900
-    steps = [int(r.split(",")[0]) for r in (tmp_path / "evaluations.csv").read_text().split()[1:]]
+    res = cli("run", *TINY, f"hydra.run.dir={run}", "resume=true", "train.total_timesteps=900")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "resuming from model_300.zip" in res.stdout + res.stderr
+    steps = [int(r.split(",")[0]) for r in (run / "evaluations.csv").read_text().split()[1:]]
     assert steps == [300, 600, 900]
 
 

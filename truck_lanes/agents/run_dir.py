@@ -48,7 +48,9 @@ class RunRefused(Exception):
 class RunWriteFailed(RunRefused):
     """A file of the run could not be written (a full disk, an unwritable folder).
 
-    The message names the file and what to do; nothing half-written is left behind.
+    The message names the file and what to do; nothing half-written is left behind. It is
+    raised with the ``OSError`` as its context, not its cause, so that the one-line error
+    does not repeat the reason, while ``--debug`` still shows both traces.
     """
 
     def __init__(self, path: Path, exc: OSError) -> None:
@@ -91,7 +93,7 @@ def atomic_target(path: Path, tmp_name: str | None = None) -> Iterator[Path]:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         if isinstance(exc, OSError):
-            raise RunWriteFailed(path, exc) from exc
+            raise RunWriteFailed(path, exc)  # noqa: B904  (see RunWriteFailed)
         raise
 
 
@@ -151,7 +153,7 @@ def append_evaluation(path: Path, row: Mapping[str, float]) -> None:
         with contextlib.suppress(OSError):
             if path.is_file():
                 os.truncate(path, size)
-        raise RunWriteFailed(path, exc) from exc
+        raise RunWriteFailed(path, exc)  # noqa: B904  (see RunWriteFailed)
 
 
 def truncate_evaluations(path: Path, max_timesteps: int) -> int:

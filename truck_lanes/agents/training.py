@@ -550,7 +550,7 @@ def _train(
         with contextlib.suppress(Exception):
             logger.close()
         env.close()
-        raise RunRefused(f"{exc}: {continue_with}") from exc
+        raise RunRefused(f"{exc}: {continue_with}")  # noqa: B904  (see RunWriteFailed)
     finally:
         interrupt_cb.restore()
     record.done_timesteps = model.num_timesteps
@@ -559,7 +559,7 @@ def _train(
     try:
         record.write(run_dir)
     except RunWriteFailed as exc:
-        raise RunRefused(f"{exc}: {continue_with}") from exc
+        raise RunRefused(f"{exc}: {continue_with}")  # noqa: B904  (see RunWriteFailed)
     logger.close()
     env.close()
     last = eval_cb.last
