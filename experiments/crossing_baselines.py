@@ -20,15 +20,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from truck_lanes.envs import EVAL_SEED_BASE, Policy, evaluate, make_policy, make_sim_params
-from truck_lanes.envs.crossing_policies import (
+from truck_lanes.envs import (
+    EVAL_SEED_BASE,
     CrossingScriptedDriver,
     GapAcceptanceDriver,
     GapAcceptanceParams,
+    Policy,
+    evaluate,
+    make_policy,
+    make_sim_params,
+    run_episodes,
 )
-from truck_lanes.envs.evaluation import run_episodes
 from truck_lanes.sim import BatchedSim
-from truck_lanes.sim.layout import V_V
 
 CRITICAL_GAPS = (4.5, 5.5, 6.5, 8.5)
 """[s]: other critical gaps than the reference's 7.5 s; 6.5 s is the HCM's passenger car."""
@@ -69,7 +72,7 @@ def main() -> None:
         def count(
             sim: BatchedSim, rows_: np.ndarray, actions: np.ndarray, standing: np.ndarray = standing
         ) -> None:
-            standing[rows_] += sim.veh[rows_, 0, V_V] < 0.1
+            standing[rows_] += sim.ego_speeds(rows_) < 0.1
 
         again = run_episodes(replay, params, seeds, on_decision=count)
         assert np.array_equal(again.distance, ep.distance), "the replay differs"

@@ -32,11 +32,15 @@ EVALUATIONS_CSV = "evaluations.csv"
 RUN_JSON = "run.json"
 """File name of a run's self-description (docs/runs.md)."""
 
-ENV_IDS = {"highway": "TruckHighway-v0", "overtake": "TruckOvertake-v0"}
+ENV_IDS = {
+    "highway": "TruckHighway-v0",
+    "overtake": "TruckOvertake-v0",
+    "crossing": "TruckCrossing-v0",
+}
 """``truck_lanes.ENV_IDS``, restated since this module reads runs without the package; a test
 checks that the two agree."""
 
-ENVS = ("highway", "overtake")
+ENVS = ("highway", "overtake", "crossing")
 """Canonical scenario names, as in ``conf/env/<name>.yaml``."""
 
 _SEED_DIR = re.compile(r"^seed[_=-]?(\d+)$")
@@ -50,7 +54,7 @@ class RunInfo:
 
     Attributes:
         path: The run directory (the folder holding ``evaluations.csv``).
-        env: Scenario, ``"highway"`` or ``"overtake"``.
+        env: Scenario, ``"highway"``, ``"overtake"`` or ``"crossing"``.
         agent: ``"agent1"`` or ``"agent2"``.
         net: ``"cnn"`` or ``"fcnn"``.
         seed: Training seed.
@@ -152,6 +156,8 @@ def _normalise_env(value: str) -> str:
         return "overtake"
     if "highway" in low:
         return "highway"
+    if "crossing" in low:
+        return "crossing"
     return value
 
 

@@ -25,8 +25,8 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from truck_lanes.envs import SCENARIOS
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
-from truck_lanes.envs.truck_env import SCENARIOS
 from truck_lanes.sim.validation import MissingFileError, UserError, check_choice
 
 __all__ = ["MissingFileError", "UserError"]  # re-exported for the CLIs
@@ -310,13 +310,7 @@ def is_user_error(exc: BaseException) -> bool:
     """
     from hydra.errors import HydraException
 
-    user: tuple[type[BaseException], ...] = (UserError, OmegaConfBaseException, HydraException)
-    # RunRefused comes with the agents layer; when it is not loaded, nothing raised it.
-    if "truck_lanes.agents" in sys.modules:
-        from truck_lanes.agents import RunRefused
-
-        user += (RunRefused,)
-    return isinstance(exc, user)
+    return isinstance(exc, UserError | OmegaConfBaseException | HydraException)
 
 
 def one_line(exc: BaseException) -> str:
@@ -439,12 +433,14 @@ def resolve_env(
     """The scenario and sim overrides to run ``policy`` on, by default its training env.
 
     For a model, the env it was trained on comes from the model zip, else ``run.json`` or
-    ``.hydra/config.yaml`` beside it; ``env=`` and ``sim=`` apply on top. A change to what
+    ``.hydra/config.yaml`` beside it; ``env=`` and ``sim=`` apply on top. A model that
+    records none of them needs ``env=``. A change to what
     the network sees (:data:`VIEW_FIELDS`) is refused, with the difference named, unless
     ``force``; another ``agent`` is always refused (the network has its action count).
 
     Raises:
-        UserError: such a change without ``force``, or another agent.
+        UserError: such a change without ``force``, another agent, or a model without a
+            recorded env and no ``env=``.
     """
     over = plain(sim) or {}
     if not isinstance(over, dict):
@@ -452,17 +448,21 @@ def resolve_env(
     check_policy(policy)
     if not is_model_path(policy):
         return env or "highway", over
-    from truck_lanes.agents.checkpoints import model_env_spec  # lazy: torch, SB3
+    from truck_lanes.agents.run_dir import model_env_spec  # lazy: torch, SB3
 
     found = model_env_spec(Path(policy))
     if found is None:
         if not Path(policy).is_file():
             raise MissingFileError(f"policy checkpoint not found: {policy}")
-        printer(
-            f"note: {policy} does not record its training env (no spec in the zip, no "
-            "run.json or .hydra/config.yaml beside it); using the defaults"
-        )
-        return env or "highway", over
+        if env is None:
+            # Guessing the highway would evaluate an overtaking model on the wrong road.
+            raise UserError(
+                f"{policy} does not record its training env (no spec in the zip, no run.json "
+                f"or .hydra/config.yaml beside it): name it with env= (one of "
+                f"{', '.join(SCENARIOS)})"
+            )
+        printer(f"note: {policy} does not record its training env; using env={env}")
+        return env, over
     spec, source = found
     if agent is not None and agent != spec.agent:
         raise UserError(

@@ -14,7 +14,7 @@ defaults:
 
 experiment_name: paper_highway
 # Rerunning the sweep (or a SLURM requeue after a timeout) continues each run from its last
-# checkpoint; a run without one starts from scratch, a finished one only re-saves its model.
+# checkpoint; a run without one starts from scratch, a finished one is left as it is.
 resume: true
 
 hydra:

@@ -10,9 +10,17 @@ from truck_lanes.agents.dqn import DoubleDQN
 from truck_lanes.agents.networks import VehicleConvExtractor, net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
 from truck_lanes.agents.policy import SB3Policy, load_policy
+from truck_lanes.agents.run_dir import (
+    ENV_SPEC_ATTR,
+    EnvSpec,
+    read_model_env_spec,
+    recorded_env_spec,
+)
 
 __all__ = [
+    "ENV_SPEC_ATTR",
     "DoubleDQN",
+    "EnvSpec",
     "PaperEvalCallback",
     "PaperReplayBuffer",
     "PrioritizedReplayBuffer",
@@ -22,4 +30,6 @@ __all__ = [
     "VehicleConvExtractor",
     "load_policy",
     "net_policy_kwargs",
+    "read_model_env_spec",
+    "recorded_env_spec",
 ]

@@ -621,6 +621,10 @@ class BatchedSim:
             "near_collisions": e[:, E_NEAR_COUNT].copy(),
         }
 
+    def ego_speeds(self, rows: np.ndarray) -> np.ndarray:
+        """The ego's speed in each of ``rows`` [m/s] (a copy)."""
+        return self.veh[rows, 0, V_V].copy()
+
     def vehicle(self, row: int, slot: int) -> VehicleStatus:
         """Surrounding car ``slot`` (1 .. n_slots - 1) of ``row``."""
         check_range(1 <= slot < self.n_slots, "slot", f"1..{self.n_slots - 1}", slot)
