@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
+from truck_lanes.envs.truck_env import VARIANTS
 
 EXIT_USER_ERROR = 2
 """Exit status of a user error (as argparse uses)."""
@@ -47,6 +48,19 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
 
         return load_policy(spec)
     return make_policy(spec, scenario, agent, seed=seed)
+
+
+def check_variant(scenario: str, variant: str) -> None:
+    """Refuse a variant that the scenario lacks.
+
+    Raises:
+        ValueError: naming the variant and the scenario's allowed ones.
+    """
+    if variant not in VARIANTS[scenario]:
+        raise ValueError(
+            f"variant={variant!r} is not allowed for env={scenario}: choose one of "
+            f"{', '.join(VARIANTS[scenario])}"
+        )
 
 
 def is_model_path(spec: str) -> bool:

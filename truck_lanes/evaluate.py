@@ -7,11 +7,13 @@ Examples::
     python -m truck_lanes.evaluate policy=random agent=agent2
     python -m truck_lanes.evaluate policy=results/runs/highway/agent2-cnn/seed0/final_model.zip
     python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
+    python -m truck_lanes.evaluate policy=model.zip variant=standstill
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
 ``sim=`` apply on top; one that changes what the network sees is refused unless
-``force=true``.
+``force=true``. ``variant=`` names a situation outside the training distribution
+(docs/environments.md, "Situations outside training"), applied on top of all that.
 
 Prints the paper's figures (p̂, p̃, action shares, the p̃ histogram, the reference's own p̂)
 and writes a summary CSV (one row) and an ``..._episodes.csv`` (one row per seed): named
@@ -36,6 +38,7 @@ from truck_lanes.cli_common import (
     announce_compile,
     build_policy,
     check_known_keys,
+    check_variant,
     check_writable_file,
     cli_main,
     describe_fields,
@@ -47,7 +50,8 @@ from truck_lanes.cli_common import (
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
 from truck_lanes.envs.safety import SafetyLayer
-from truck_lanes.envs.truck_env import SCENARIOS
+from truck_lanes.envs.truck_env import SCENARIOS, make_sim_params
+from truck_lanes.sim.params import TRAIN_VARIANT
 
 
 @dataclass
@@ -62,6 +66,9 @@ class EvaluateConfig:
     """Action space of ``policy=random`` (``agent1``/``agent2``, default agent2)."""
     sim: dict[str, Any] = field(default_factory=dict)
     """SimParams overrides, on top of a model's training env, e.g. {idm: {T: 1.2}}."""
+    variant: str = TRAIN_VARIANT
+    """Situation: ``train`` (the training distribution), or outside it: ``standstill``,
+    ``fast_cars`` (highway), ``fast_oncoming``, ``oncoming_platoon`` (overtake)."""
     force: bool = False
     """Evaluate even when env/sim change what the model sees (its observation)."""
     n_episodes: int = 1000
@@ -108,7 +115,8 @@ def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path,
     else:
         name = cfg.policy if cfg.policy != "random" else f"random-{cfg.agent or 'agent2'}"
     out = Path(cfg.out_dir)
-    stem, n = f"eval_{name}_{scenario}", 1
+    where = scenario if cfg.variant == TRAIN_VARIANT else f"{scenario}-{cfg.variant}"
+    stem, n = f"eval_{name}_{where}", 1
     while True:
         tag = "" if n == 1 else f"-{n}"
         summary, episodes = out / f"{stem}{tag}.csv", out / f"{stem}{tag}_episodes.csv"
@@ -143,6 +151,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     if cfg.n_episodes < 1:
         raise ValueError(f"n_episodes={cfg.n_episodes!r} is out of range: allowed >= 1")
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
+    check_variant(scenario, cfg.variant)
+    params = make_sim_params(scenario, sim, cfg.variant)
     policy = build_policy(cfg.policy, scenario, cfg.agent)
     if cfg.out is None:
         out = Path(cfg.out_dir)
@@ -159,7 +169,12 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         policy = SafetyLayer(policy)
     announce_compile()
     result = evaluate(
-        policy, scenario, cfg.n_episodes, sim=sim, seed_base=cfg.seed_base, progress=cfg.progress
+        policy,
+        scenario,
+        cfg.n_episodes,
+        sim=params,
+        seed_base=cfg.seed_base,
+        progress=cfg.progress,
     )
     print(result.table())
     print("  p̃ histogram:")
@@ -171,6 +186,7 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         "n_episodes": cfg.n_episodes,
         "seed_base": cfg.seed_base,
         "sim": repr(sim) if sim else "",
+        "variant": cfg.variant,
         "safety": cfg.safety,
         "reference_collision_free": result.reference_collision_free,
         **result.as_row(),

@@ -4,6 +4,7 @@ Usage::
 
     python -m truck_lanes.render env=highway policy=reference seed=7 out=ep.gif
     python -m truck_lanes.render env=overtake policy=random agent=agent2 out=ep.mp4 fps=2
+    python -m truck_lanes.render env=highway variant=standstill seed=3 out=standstill.gif
 
 The file is written relative to the caller's folder; this CLI makes no Hydra run folder and
 no log files. There is one frame per decision (the simulator advances 1 s per step) plus the
@@ -31,6 +32,7 @@ from truck_lanes.cli_common import (
     announce_compile,
     build_policy,
     check_known_keys,
+    check_variant,
     check_writable_file,
     cli_main,
     describe_fields,
@@ -41,6 +43,7 @@ from truck_lanes.cli_common import (
 )
 from truck_lanes.envs import ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
+from truck_lanes.sim.params import TRAIN_VARIANT
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -65,6 +68,9 @@ class RenderConfig:
     """Stop after this many decisions; ``None`` runs to the episode's end."""
     sim: dict[str, Any] = field(default_factory=dict)
     """SimParams overrides, on top of a model's training env, e.g. {idm: {T: 1.2}}."""
+    variant: str = TRAIN_VARIANT
+    """Situation: ``train`` (the training distribution), or outside it: ``standstill``,
+    ``fast_cars`` (highway), ``fast_oncoming``, ``oncoming_platoon`` (overtake)."""
     force: bool = False
     """Render even when env/sim change what the model sees (its observation)."""
     defaults: list[Any] = field(default_factory=quiet_defaults)
@@ -96,6 +102,7 @@ def record_episode(
     seed: int = 0,
     max_steps: int | None = None,
     sim: dict[str, Any] | None = None,
+    variant: str = TRAIN_VARIANT,
 ) -> tuple[list[np.ndarray], EpisodeSummary]:
     """Run one episode of ``policy`` and draw a frame before the first and after each step.
 
@@ -106,6 +113,7 @@ def record_episode(
         seed: Seed of ``env.reset``.
         max_steps: Stop after this many decisions; ``None`` runs to the episode's end.
         sim: SimParams overrides of the env.
+        variant: The env's ``variant`` (docs/environments.md).
 
     Returns:
         The frames (``steps + 1`` of them, each ``(H, W, 3)`` uint8) and a summary.
@@ -116,6 +124,8 @@ def record_episode(
     if scenario not in ENV_IDS:
         raise ValueError(f"env={scenario!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
     kwargs: dict[str, Any] = {"sim": sim} if sim else {}
+    if variant != TRAIN_VARIANT:
+        kwargs["variant"] = variant
     env = gym.make(ENV_IDS[scenario], agent=policy.agent, render_mode="rgb_array", **kwargs)
     try:
         obs, info = env.reset(seed=seed)
@@ -212,10 +222,11 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
             "episode"
         )
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
+    check_variant(scenario, cfg.variant)
     policy = build_policy(cfg.policy, scenario, cfg.agent, seed=cfg.seed)
     announce_compile()
     frames, summary = record_episode(
-        scenario, policy, seed=cfg.seed, max_steps=cfg.max_steps, sim=sim
+        scenario, policy, seed=cfg.seed, max_steps=cfg.max_steps, sim=sim, variant=cfg.variant
     )
     return write_video(frames, cfg.out, cfg.fps), summary
 

@@ -15,6 +15,7 @@ from truck_lanes.envs.policies import Policy, make_policy
 from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer, SafetyParams, SafetyWrapper
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
+    VARIANTS,
     RewardParams,
     TruckEnv,
     TruckHighwayEnv,
@@ -30,6 +31,7 @@ __all__ = [
     "INTERVENTIONS",
     "PI_HIST_EDGES",
     "SCENARIOS",
+    "VARIANTS",
     "EpisodeStats",
     "EvalResult",
     "LookaheadPlanner",

@@ -14,17 +14,23 @@ from gymnasium import spaces
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide
 from truck_lanes.sim import OBS_SIZE, SCENARIO_KINDS, BatchedSim, EgoStatus, obs_bounds
 from truck_lanes.sim.params import (
+    TRAIN_VARIANT,
     ParamError,
     ParamTypeError,
     SimParams,
+    apply_variant,
     check_range,
     check_types,
     highway_scenario,
     overtake_scenario,
+    variant_names,
 )
 
 SCENARIOS = SCENARIO_KINDS
 """The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``."""
+
+VARIANTS = {scenario: variant_names(scenario) for scenario in SCENARIOS}
+"""The ``variant=`` names of each scenario, ``"train"`` (the paper's case) first."""
 
 
 @dataclass(frozen=True)
@@ -71,11 +77,19 @@ class RewardParams:
         return cls(**reward)
 
 
-def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None) -> SimParams:
+def make_sim_params(
+    scenario: str,
+    sim: SimParams | dict[str, Any] | None = None,
+    variant: str = TRAIN_VARIANT,
+) -> SimParams:
     """The simulation parameters of ``scenario``, with optional nested overrides.
 
+    ``variant`` names a situation outside the training distribution
+    (:data:`~truck_lanes.sim.params.VARIANTS`, docs/environments.md); its overrides apply
+    on top of ``sim``. ``"train"`` is the paper's case.
+
     Raises:
-        ValueError: an unknown scenario or override field, naming the allowed values.
+        ValueError: an unknown scenario, variant or override field, naming the allowed values.
     """
     if scenario not in SCENARIOS:
         raise ValueError(
@@ -85,12 +99,14 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
         raise ParamTypeError(
             f"sim={sim!r} must be a SimParams or a mapping of its fields, e.g. {{idm: {{T: 1.2}}}}"
         )
+    if not isinstance(variant, str):
+        raise ParamTypeError(f"variant={variant!r} must be a string, e.g. {TRAIN_VARIANT!r}")
     if isinstance(sim, SimParams):
         if sim.scenario.kind != scenario:
             raise ValueError(
                 f"sim.scenario.kind={sim.scenario.kind!r} does not match scenario={scenario!r}"
             )
-        return sim
+        return apply_variant(sim, variant)
     overrides = dict(sim or {})
     base_scenario = highway_scenario if scenario == "highway" else overtake_scenario
     sc_overrides = overrides.pop("scenario", {})
@@ -99,7 +115,7 @@ def make_sim_params(scenario: str, sim: SimParams | dict[str, Any] | None = None
             f"sim.scenario={sc_overrides!r} must be a mapping of ScenarioParams fields"
         )
     sc = base_scenario(**sc_overrides)
-    return SimParams(scenario=sc).replace(**overrides)
+    return apply_variant(SimParams(scenario=sc).replace(**overrides), variant)
 
 
 def observation_space() -> spaces.Box:
@@ -168,6 +184,10 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
     - ``sim``: a :class:`~truck_lanes.sim.params.SimParams`, or a dict of nested overrides,
       e.g. ``{"idm": {"T": 1.2}, "scenario": {"n_cars": 6}}``.
     - ``reward``: a :class:`RewardParams` or a dict of its fields.
+    - ``variant``: ``"train"`` (default, the paper's case) or a situation outside the
+      training distribution: ``"standstill"`` or ``"fast_cars"`` on the highway,
+      ``"fast_oncoming"`` or ``"oncoming_platoon"`` when overtaking
+      (docs/environments.md, "Situations outside training").
 
     ## Version History
     The ids stay ``-v0``; the package version tells the env versions apart, and
@@ -194,6 +214,7 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         sim: SimParams | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
+        variant: str = TRAIN_VARIANT,
     ) -> None:
         if agent not in AGENTS:
             raise ValueError(f"agent={agent!r} is not allowed: choose one of {', '.join(AGENTS)}")
@@ -205,7 +226,8 @@ class TruckEnv(gym.Env[np.ndarray, np.int64]):
         self.scenario = scenario
         self.agent = agent
         self.render_mode = render_mode
-        self.params = make_sim_params(scenario, sim)
+        self.variant = variant
+        self.params = make_sim_params(scenario, sim, variant)
         self.reward_params = RewardParams.from_overrides(reward)
         self.action_names = ACTION_NAMES[agent]
         self.observation_space = observation_space()
@@ -342,8 +364,9 @@ class TruckHighwayEnv(TruckEnv):
         render_mode: str | None = None,
         sim: SimParams | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
+        variant: str = TRAIN_VARIANT,
     ) -> None:
-        super().__init__("highway", agent, render_mode, sim, reward)
+        super().__init__("highway", agent, render_mode, sim, reward, variant)
 
 
 class TruckOvertakeEnv(TruckEnv):
@@ -355,5 +378,6 @@ class TruckOvertakeEnv(TruckEnv):
         render_mode: str | None = None,
         sim: SimParams | dict[str, Any] | None = None,
         reward: RewardParams | dict[str, Any] | None = None,
+        variant: str = TRAIN_VARIANT,
     ) -> None:
-        super().__init__("overtake", agent, render_mode, sim, reward)
+        super().__init__("overtake", agent, render_mode, sim, reward, variant)

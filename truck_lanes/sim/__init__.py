@@ -24,6 +24,8 @@ from truck_lanes.sim.layout import (
 )
 from truck_lanes.sim.params import (
     SCENARIO_KINDS,
+    TRAIN_VARIANT,
+    VARIANTS,
     BodyParams,
     IDMParams,
     LateralParams,
@@ -31,8 +33,11 @@ from truck_lanes.sim.params import (
     ScenarioParams,
     SimParams,
     TrafficParams,
+    Variant,
+    apply_variant,
     highway_scenario,
     overtake_scenario,
+    variant_names,
 )
 from truck_lanes.sim.scenario import Scenario
 
@@ -42,6 +47,8 @@ __all__ = [
     "OBS_SIZE",
     "OBS_VEHICLES",
     "SCENARIO_KINDS",
+    "TRAIN_VARIANT",
+    "VARIANTS",
     "BatchedSim",
     "BodyParams",
     "EgoPose",
@@ -54,9 +61,12 @@ __all__ = [
     "Scene",
     "SimParams",
     "TrafficParams",
+    "Variant",
     "VehicleStatus",
+    "apply_variant",
     "highway_scenario",
     "obs_bounds",
     "obs_slot",
     "overtake_scenario",
+    "variant_names",
 ]

@@ -468,10 +468,7 @@ class BatchedSim:
         self.batch_size = batch_size
         sc = params.scenario
         self.n_slots = 1 + sc.n_cars
-        coverage = (
-            sc.max_duration * max(params.traffic.fast_range[1], params.traffic.slow_range[1])
-            + sc.window
-        )
+        coverage = sc.max_duration * params.traffic.max_speed + sc.window
         self.n_segments = n_segments(params.traffic, coverage)
         self.p = pack_params(params)
         self.veh = np.zeros((batch_size, self.n_slots, V_COLS))

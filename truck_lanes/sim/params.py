@@ -267,14 +267,29 @@ class TrafficParams:
     """Length of a constant-speed segment of a trajectory [m]."""
     ramp_length: float = 20.0
     """A step between segments is a linear ramp over this distance [m]."""
+    oncoming_speed_range: tuple[float, float] | None = None
+    """Desired-speed range of the oncoming cars of the overtaking case [m/s]; None: the
+    ``slow_range`` (the paper)."""
 
     def __post_init__(self) -> None:
         check_types(self, "traffic")
-        for name in ("slow_range", "fast_range", "segment_range"):
+        for name in ("slow_range", "fast_range", "segment_range", "oncoming_speed_range"):
+            if getattr(self, name) is None:
+                continue
             lo, hi = getattr(self, name)
             _check(0 <= lo <= hi, f"traffic.{name}", "0 <= low <= high", (lo, hi))
         _check(self.segment_range[0] > 0, "traffic.segment_range", "low > 0", self.segment_range)
         _check(self.ramp_length >= 0, "traffic.ramp_length", ">= 0", self.ramp_length)
+
+    @property
+    def oncoming_range(self) -> tuple[float, float]:
+        """Desired-speed range of the oncoming cars in use [m/s]."""
+        return self.slow_range if self.oncoming_speed_range is None else self.oncoming_speed_range
+
+    @property
+    def max_speed(self) -> float:
+        """The highest desired speed any car can draw [m/s]."""
+        return max(self.slow_range[1], self.fast_range[1], self.oncoming_range[1])
 
 
 SCENARIO_KINDS = ("highway", "overtake")
@@ -287,6 +302,8 @@ class ScenarioParams:
 
     ``kind`` is ``"highway"`` (3 lanes, one direction, 8 cars in a 200 m window) or
     ``"overtake"`` (a right lane plus an oncoming left lane, one slow car ahead, two oncoming).
+    ``stopped_gap`` and ``platoon_gap`` are off in the paper's cases; the named situations
+    outside the training distribution (:data:`VARIANTS`) turn them on.
     """
 
     kind: str = "highway"
@@ -315,6 +332,13 @@ class ScenarioParams:
     """Overtaking: ego front bumper to the slow car's rear bumper [m]."""
     oncoming_range: tuple[float, float] = (300.0, 1100.0)
     """Overtaking: distance of the two oncoming cars ahead of the ego [m]."""
+    stopped_gap: tuple[float, float] | None = None
+    """Highway: the first car stands still in the ego's lane for the whole episode, its rear
+    bumper this far ahead of the ego's front bumper [m]; None: no stopped car (the paper)."""
+    platoon_gap: tuple[float, float] | None = None
+    """Overtaking: the oncoming cars after the first follow it as a platoon, each at a bumper
+    gap drawn from this range [m]; None: each oncoming car is drawn in ``oncoming_range``,
+    at least ``min_gap`` apart (the paper)."""
     reject_decel: float = 9.0
     """Rejection rule: braking available to a follower to match its leader's speed [m/s²]."""
     max_rejections: int = 1000
@@ -356,9 +380,33 @@ class ScenarioParams:
             f"(0, ego_max_speed={self.ego_max_speed}]",
             self.ego_speed,
         )
+        for name in ("stopped_gap", "platoon_gap"):
+            if getattr(self, name) is not None:
+                lo, hi = getattr(self, name)
+                _check(0 <= lo <= hi, f"scenario.{name}", "0 <= low <= high", (lo, hi))
         if self.kind == "overtake":
             _check(self.n_lanes == 2, "scenario.n_lanes", "2 for 'overtake'", self.n_lanes)
-            _check(self.n_cars == 3, "scenario.n_cars", "3 for 'overtake'", self.n_cars)
+            # One slow car ahead, the rest oncoming: the paper's 3, or a platoon of more.
+            allowed = "3 for 'overtake'" if self.platoon_gap is None else "3..8 with a platoon"
+            _check(
+                self.n_cars == 3 or (self.platoon_gap is not None and 3 <= self.n_cars <= 8),
+                "scenario.n_cars",
+                allowed,
+                self.n_cars,
+            )
+            _check(
+                self.stopped_gap is None,
+                "scenario.stopped_gap",
+                "None for 'overtake' (a stopped car is a highway situation)",
+                self.stopped_gap,
+            )
+        else:
+            _check(
+                self.platoon_gap is None,
+                "scenario.platoon_gap",
+                "None for 'highway' (platoons are oncoming traffic)",
+                self.platoon_gap,
+            )
 
 
 def highway_scenario(**overrides: Any) -> ScenarioParams:
@@ -426,7 +474,7 @@ class SimParams:
         # Δv / obs_speed must stay in the observation Box's [-2, 2]: the largest speed
         # difference is a car against a stopped ego, or an oncoming car against the ego.
         sc, tr = self.scenario, self.traffic
-        car_max = max(tr.slow_range[1], tr.fast_range[1])
+        car_max = tr.max_speed
         spread = (
             car_max + sc.ego_max_speed if sc.kind == "overtake" else max(car_max, sc.ego_max_speed)
         )
@@ -506,3 +554,80 @@ def _replace(obj: T, overrides: Any, where: str) -> T:
         _known(obj, key, where)
     fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     return dataclasses.replace(obj, **fixed)  # type: ignore[type-var]
+
+
+TRAIN_VARIANT = "train"
+"""The name of the training distribution itself: the paper's cases, no override."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A named situation outside the training distribution of one case.
+
+    It is data: overrides of :class:`SimParams` (as for :meth:`SimParams.replace`) that turn
+    on parameters of the scenario generator which the paper's cases leave off, or widen its
+    ranges past those of training. See docs/environments.md, "Situations outside training".
+    """
+
+    name: str
+    kind: str
+    """The case it belongs to, a :data:`SCENARIO_KINDS` entry."""
+    summary: str
+    """One line: what the situation is."""
+    overrides: Mapping[str, Mapping[str, Any]]
+    """Nested SimParams overrides, applied on top of the env's own parameters."""
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant(
+            "standstill",
+            "highway",
+            "a stopped car in the truck's lane, 150-400 m ahead (bumper to bumper) at the start",
+            {"scenario": {"stopped_gap": (150.0, 400.0)}},
+        ),
+        Variant(
+            "fast_cars",
+            "highway",
+            "cars from behind at 33.3-49.95 m/s: above the training maximum, up to 1.5x it",
+            {"traffic": {"fast_range": (33.3, 1.5 * 33.3)}},
+        ),
+        Variant(
+            "fast_oncoming",
+            "overtake",
+            "oncoming cars at 27.8-36.1 m/s (100-130 km/h), above any car of training (23.6)",
+            {"traffic": {"oncoming_speed_range": (27.8, 36.1)}},
+        ),
+        Variant(
+            "oncoming_platoon",
+            "overtake",
+            "five oncoming cars in a platoon, 15-40 m apart, instead of two far apart",
+            {"scenario": {"n_cars": 6, "platoon_gap": (15.0, 40.0)}},
+        ),
+    )
+}
+"""The situations outside training, by name (docs/environments.md)."""
+
+
+def variant_names(kind: str) -> tuple[str, ...]:
+    """The variants of a case, :data:`TRAIN_VARIANT` first."""
+    return (TRAIN_VARIANT, *(v.name for v in VARIANTS.values() if v.kind == kind))
+
+
+def apply_variant(params: SimParams, variant: str) -> SimParams:
+    """``params`` with the overrides of the named variant (``"train"``: unchanged).
+
+    Raises:
+        ParamError: a name that is no variant of ``params.scenario.kind``, naming the allowed.
+    """
+    kind = params.scenario.kind
+    allowed = variant_names(kind)
+    if variant not in allowed:
+        raise ParamError(
+            f"variant={variant!r} is not allowed for the {kind} case: choose one of "
+            f"{', '.join(allowed)}"
+        )
+    if variant == TRAIN_VARIANT:
+        return params
+    return params.replace(**VARIANTS[variant].overrides)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from truck_lanes.sim.params import SimParams
+from truck_lanes.sim.params import SimParams, TrafficParams
 from truck_lanes.sim.trajectory import draw_trajectory
 
 
@@ -72,12 +72,23 @@ def unavoidable(sc: Scenario, params: SimParams) -> bool:
     return False
 
 
+def _standing(traffic: TrafficParams, start: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """A trajectory of desired speed 0 everywhere: the car stands, whatever comes."""
+    starts = start + traffic.segment_range[1] * np.arange(k, dtype=float)
+    return starts, np.zeros(k)
+
+
 def _highway(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
     sc, tr = params.scenario, params.traffic
     car_len, truck_len = params.car.length, params.truck.length
     half = 0.5 * sc.window
-    xs: list[float] = []
-    lanes: list[int] = []
+    fixed_x: list[float] = []
+    if sc.stopped_gap is not None:
+        # Beyond the window (its cars start within ±window/2), so it never crowds them.
+        gap = float(rng.uniform(*sc.stopped_gap))
+        fixed_x.append(0.5 * truck_len + gap + 0.5 * car_len)
+    xs: list[float] = list(fixed_x)
+    lanes: list[int] = [sc.ego_lane] * len(fixed_x)
     # Rejection sampling of positions; a full restart if the window runs out of room.
     while len(xs) < sc.n_cars:
         for _ in range(1000):
@@ -94,12 +105,15 @@ def _highway(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
                 lanes.append(lane)
                 break
         else:
-            xs.clear()
-            lanes.clear()
+            xs[len(fixed_x) :] = []
+            lanes[len(fixed_x) :] = []
     car_x = np.array(xs)
     starts = np.empty((sc.n_cars, k))
     speeds = np.empty((sc.n_cars, k))
     for j in range(sc.n_cars):
+        if j < len(fixed_x):
+            starts[j], speeds[j] = _standing(tr, car_x[j], k)
+            continue
         rng_range = tr.slow_range if car_x[j] > 0.0 else tr.fast_range
         starts[j], speeds[j] = draw_trajectory(rng, tr, rng_range, car_x[j], k)
     return Scenario(
@@ -122,19 +136,27 @@ def _overtake(rng: np.random.Generator, params: SimParams, k: int) -> Scenario:
     lead_x = ego_front + sc.lead_gap + 0.5 * car_len
     # Oncoming distances: ego front bumper to the oncoming car's front bumper.
     lo, hi = sc.oncoming_range
-    while True:
-        d1, d2 = rng.uniform(lo, hi, size=2)
-        if abs(d1 - d2) - car_len >= sc.min_gap:
-            break
-    on_x = ego_front + np.array([d1, d2]) + 0.5 * car_len
-    car_x = np.array([lead_x, on_x[0], on_x[1]])
-    car_dir = np.array([1.0, -1.0, -1.0])
+    n_on = sc.n_cars - 1
+    if sc.platoon_gap is None:
+        while True:
+            d1, d2 = rng.uniform(lo, hi, size=2)
+            if abs(d1 - d2) - car_len >= sc.min_gap:
+                break
+        dist = np.array([d1, d2])
+    else:
+        # The head in the paper's range; each follower one car length plus a gap behind it.
+        gaps = rng.uniform(sc.platoon_gap[0], sc.platoon_gap[1], size=n_on - 1)
+        dist = rng.uniform(lo, hi) + np.concatenate(([0.0], np.cumsum(gaps + car_len)))
+    on_x = ego_front + dist + 0.5 * car_len
+    car_x = np.concatenate(([lead_x], on_x))
+    car_dir = np.concatenate(([1.0], -np.ones(n_on)))
     oncoming_lane = sc.n_lanes - 1
-    lanes = np.array([sc.ego_lane, oncoming_lane, oncoming_lane], dtype=np.int64)
-    starts = np.empty((3, k))
-    speeds = np.empty((3, k))
-    for j in range(3):
-        starts[j], speeds[j] = draw_trajectory(rng, tr, tr.slow_range, car_dir[j] * car_x[j], k)
+    lanes = np.array([sc.ego_lane] + [oncoming_lane] * n_on, dtype=np.int64)
+    starts = np.empty((sc.n_cars, k))
+    speeds = np.empty((sc.n_cars, k))
+    for j in range(sc.n_cars):
+        speed_range = tr.slow_range if car_dir[j] > 0 else tr.oncoming_range
+        starts[j], speeds[j] = draw_trajectory(rng, tr, speed_range, car_dir[j] * car_x[j], k)
     return Scenario(
         ego_x=0.0,
         ego_lane=sc.ego_lane,
