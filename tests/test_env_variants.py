@@ -148,11 +148,11 @@ def test_a_variant_the_case_lacks_is_refused_naming_the_allowed(
 
 
 def test_stopped_car_and_platoon_fields_belong_to_their_case() -> None:
-    with pytest.raises(ParamError, match="scenario.stopped_gap"):
+    with pytest.raises(ParamError, match=r"scenario\.stopped_gap"):
         make_sim_params("overtake", {"scenario": {"stopped_gap": (150.0, 400.0)}})
-    with pytest.raises(ParamError, match="scenario.platoon_gap"):
+    with pytest.raises(ParamError, match=r"scenario\.platoon_gap"):
         make_sim_params("highway", {"scenario": {"platoon_gap": (15.0, 40.0)}})
-    with pytest.raises(ParamError, match="scenario.n_cars"):
+    with pytest.raises(ParamError, match=r"scenario\.n_cars"):
         make_sim_params("overtake", {"scenario": {"n_cars": 5}})
 
 
