@@ -232,11 +232,14 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     csv_path, md_path = out.with_suffix(".csv"), out.with_suffix(".md")
-    command = "python -m experiments.ood " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    command = command.rstrip()
+    # Kept or re-rendered rows are those a full run makes (each depends only on its job), so
+    # the command that makes the file is the one without these two flags.
+    words = [a for a in sys.argv[1:] if a not in ("--keep-existing", "--render")]
+    command = " ".join(["python -m experiments.ood", *(shlex.quote(a) for a in words)])
     if args.render:
         frame = pd.read_csv(csv_path, dtype={"seed": str}, keep_default_na=False)
-        md_path.write_text(render_md(frame, command, None), encoding="utf-8")
+        wall = float(np.sum(frame["wall_time"].astype(float)))
+        md_path.write_text(render_md(frame, command, wall), encoding="utf-8")
         print(f"wrote {md_path}")
         return
     todo = jobs(args.policies, args.safety, args.variants)

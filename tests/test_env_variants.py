@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import truck_lanes  # noqa: F401  (registers the ids)
-from truck_lanes.envs import VARIANTS, make_sim_params
-from truck_lanes.envs.evaluation import EVAL_SEED_BASE
+from truck_lanes.envs import VARIANTS, make_policy, make_sim_params
+from truck_lanes.envs.evaluation import EVAL_SEED_BASE, run_episodes
 from truck_lanes.evaluate import EvaluateConfig
 from truck_lanes.evaluate import run as evaluate_run
 from truck_lanes.render import RenderConfig, render
@@ -103,6 +103,13 @@ def test_fast_cars_come_from_behind_above_the_training_max_up_to_1_5_times_it() 
             fastest = max(fastest, sc.traj_speeds[behind].max())
         assert sc.traj_speeds[~behind].max(initial=0.0) <= 23.6  # cars ahead as in training
     assert fastest > 1.4 * TRAIN_MAX
+
+
+def test_fast_cars_never_rear_end_the_reference_in_the_first_seconds() -> None:
+    # With training's 9 m/s² rejection rule, 5 of these 200 starts ended so within 3 s.
+    params = make_sim_params("highway", None, "fast_cars")
+    ep = run_episodes(make_policy("reference", "highway"), params, EVAL_SEED_BASE + np.arange(200))
+    assert not np.any(ep.collided & (ep.distance < 100.0))
 
 
 def test_fast_oncoming_cars_are_faster_than_any_car_of_training() -> None:

@@ -591,7 +591,11 @@ VARIANTS: dict[str, Variant] = {
             "fast_cars",
             "highway",
             "cars from behind at 33.3-49.95 m/s: above the training maximum, up to 1.5x it",
-            {"traffic": {"fast_range": (33.3, 1.5 * 33.3)}},
+            # The rejection rule assumes that the leader keeps its speed: with 9 m/s², a car
+            # closing at up to 25 m/s hit the truck braking for its own leader within 3 s in
+            # 19 of the 1,000 evaluation starts, which no policy can avoid; 4.5 m/s² leaves
+            # time to act (0 such starts).
+            {"traffic": {"fast_range": (33.3, 1.5 * 33.3)}, "scenario": {"reject_decel": 4.5}},
         ),
         Variant(
             "fast_oncoming",
