@@ -841,6 +841,8 @@ def test_experiments_import_only_the_public_api_of_truck_lanes() -> None:
     import importlib
 
     public = {"truck_lanes", "truck_lanes.sim", "truck_lanes.envs", "truck_lanes.agents"}
+    # The command-line entry points are public too: an experiment may run one's own code.
+    public |= {"truck_lanes.evaluate", "truck_lanes.render", "truck_lanes.run"}
     for path in sorted((REPO / "experiments").glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):

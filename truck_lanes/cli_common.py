@@ -27,7 +27,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 from truck_lanes.envs import SCENARIOS
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
-from truck_lanes.sim.validation import MissingFileError, UserError, check_choice
+from truck_lanes.envs.truck_env import VARIANTS
+from truck_lanes.sim.validation import MissingFileError, ParamError, UserError, check_choice
 
 __all__ = ["MissingFileError", "UserError"]  # re-exported for the CLIs
 
@@ -51,6 +52,19 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
 
         return load_policy(spec)
     return make_policy(spec, scenario, agent, seed=seed)
+
+
+def check_variant(scenario: str, variant: str) -> None:
+    """Refuse a variant that the scenario lacks.
+
+    Raises:
+        ParamError: naming the variant and the scenario's allowed ones.
+    """
+    if variant not in VARIANTS[scenario]:
+        raise ParamError(
+            f"variant={variant!r} is not allowed for env={scenario}: choose one of "
+            f"{', '.join(VARIANTS[scenario])}"
+        )
 
 
 def is_model_path(spec: str) -> bool:

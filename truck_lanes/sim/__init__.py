@@ -25,6 +25,8 @@ from truck_lanes.sim.layout import (
 )
 from truck_lanes.sim.params import (
     SCENARIO_KINDS,
+    TRAIN_VARIANT,
+    VARIANTS,
     BodyParams,
     CrossingParams,
     IDMParams,
@@ -33,9 +35,12 @@ from truck_lanes.sim.params import (
     ScenarioParams,
     SimParams,
     TrafficParams,
+    Variant,
+    apply_variant,
     crossing_scenario,
     highway_scenario,
     overtake_scenario,
+    variant_names,
 )
 from truck_lanes.sim.scenario import Scenario
 
@@ -45,6 +50,8 @@ __all__ = [
     "OBS_SIZE",
     "OBS_VEHICLES",
     "SCENARIO_KINDS",
+    "TRAIN_VARIANT",
+    "VARIANTS",
     "BatchedSim",
     "BodyParams",
     "CrossingParams",
@@ -58,10 +65,13 @@ __all__ = [
     "Scene",
     "SimParams",
     "TrafficParams",
+    "Variant",
     "VehicleStatus",
+    "apply_variant",
     "crossing_scenario",
     "highway_scenario",
     "obs_bounds",
     "obs_slot",
     "overtake_scenario",
+    "variant_names",
 ]
