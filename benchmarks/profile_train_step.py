@@ -78,7 +78,7 @@ def profile(net: str, reps: int) -> dict[str, float]:
     model.learn(3000)  # fills the buffer with random-action transitions, no update yet
     batch = model.replay_buffer.sample_tensors(32)  # type: ignore[union-attr]
     obs, _, next_obs, _, _ = batch
-    m_on, m_tg = model._m_online, ManualQNet(model.q_net_target)
+    m_on, m_tg = ManualQNet(model.q_net), ManualQNet(model.q_net_target)
     assert m_on is not None
     auto = paper_model(net, 10, manual_grad=False)
 

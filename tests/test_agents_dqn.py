@@ -238,8 +238,8 @@ def test_the_class_and_the_cli_model_take_the_papers_values_from_one_source():
         assert type(opt) is th.optim.RMSprop
         assert (group["alpha"], group["eps"]) == (t.rmsprop_alpha, t.rmsprop_eps)
         # Training runs the compiled hand-written update (built here, compiled at first use).
-        engine = m._hand_written_engine()
-        assert engine is not None and engine.compile_requested
+        assert m._engine is not None and m._engine.ready(m)
+        assert m._engine.fused is not None and m._engine.fused.compile_requested
 
 
 def test_make_model_takes_the_optimizer_settings_from_the_config():

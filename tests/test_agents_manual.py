@@ -39,7 +39,7 @@ def _trained(net: str, manual: bool | None) -> DoubleDQN:
 def autograd_copy(m: DoubleDQN) -> DoubleDQN:
     """The same model and state on the reference engine (SB3's autograd)."""
     auto = copy.deepcopy(m)
-    auto._m_online = auto._update_engine = None
+    auto._engine = None
     return auto
 
 
@@ -127,10 +127,10 @@ def test_manual_gradients_equal_autograd(net):
 @pytest.mark.parametrize("net", ["cnn", "fcnn"])
 def test_manual_update_equals_autograd_update(net):
     m = trained(net)
-    assert m._m_online is not None
+    assert m._engine is not None
     auto = autograd_copy(m)
     _train_both(m, auto, 5)
-    assert m._update_engine is not None and auto._hand_written_engine() is None
+    assert m._engine.fused is not None and auto._engine is None
     for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
         th.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
     for p, q in zip(m.q_net.parameters(), auto.q_net.parameters(), strict=True):
@@ -143,7 +143,7 @@ def test_manual_path_survives_save_load_and_keeps_training(tmp_path):
     m = trained("cnn")
     m.save(tmp_path / "m.zip")
     loaded = DoubleDQN.load(tmp_path / "m.zip", env=StubTruckEnv("agent2"))
-    assert loaded._m_online is not None
+    assert loaded._engine is not None
     sq = [loaded.policy.optimizer.state[p]["square_avg"].clone() for p in loaded.q_net.parameters()]
     for a, b in zip(
         sq, [m.policy.optimizer.state[p]["square_avg"] for p in m.q_net.parameters()], strict=True
@@ -172,7 +172,7 @@ def test_hand_written_update_equals_autograd_update(net, max_grad_norm):
     f = _engine_copy(m, compile=False)
     before = [p.detach().clone() for p in f.q_net.parameters()]
     _train_both(auto, f, 5)
-    assert f._update_engine is not None and not f._update_engine.compiled
+    assert f._engine is not None and f._engine.fused is not None and not f._engine.compiled
     _same_state(auto, f)
     assert all(not th.equal(p, q) for p, q in zip(before, f.q_net.parameters(), strict=True))
     assert f.logger.name_to_value["train/loss"] == pytest.approx(
@@ -185,7 +185,7 @@ def test_compiled_update_equals_autograd_update_and_survives_save_load(tmp_path)
     t = trained("cnn")
     m, c = autograd_copy(t), _engine_copy(t, compile=True)
     _train_both(m, c, 4)
-    assert c._update_engine is not None and c._update_engine.compiled  # it really ran compiled
+    assert c._engine is not None and c._engine.compiled  # it really ran compiled
     _same_state(m, c)
     c.save(tmp_path / "c.zip")
     loaded = DoubleDQN.load(tmp_path / "c.zip", env=StubTruckEnv("agent2"))
@@ -193,7 +193,7 @@ def test_compiled_update_equals_autograd_update_and_survives_save_load(tmp_path)
     loaded.replay_buffer = c.replay_buffer
     loaded.set_logger(configure(None, []))
     _train_both(m, loaded, 2)
-    assert loaded._update_engine is not None and loaded._update_engine.compiled
+    assert loaded._engine is not None and loaded._engine.compiled
     _same_state(m, loaded)
 
 
@@ -210,7 +210,7 @@ def test_a_failing_compiler_falls_back_to_the_same_update(caplog, monkeypatch):
         _train_both(auto, f, 3)
     assert "torch.compile of the DQN update failed (RuntimeError: no C++ compiler)" in caplog.text
     assert caplog.text.count("torch.compile of the DQN update failed") == 1  # once, not per step
-    assert f._update_engine is not None and not f._update_engine.compiled
+    assert f._engine is not None and f._engine.fused is not None and not f._engine.compiled
     _same_state(auto, f)
 
 
@@ -243,7 +243,7 @@ def test_the_uncompiled_update_leaves_the_greedy_action_to_the_step_that_needs_i
     for _ in range(3):
         f._last_obs = rng.uniform(-1, 1, size=(1, 27)).astype(np.float32)
         f.train(1, 32)
-        assert f._next_greedy is None  # no forward pass that an exploring step would waste
+        assert f._engine._next_greedy is None  # no forward pass an exploring step would waste
         np.testing.assert_array_equal(f._sample_action(0)[0], f.greedy_actions(f._last_obs))
 
 
@@ -253,21 +253,22 @@ def test_the_greedy_action_computed_with_the_update_is_the_nets_and_expires(monk
     # for a compile.
     monkeypatch.setattr(th, "compile", lambda fn, **kwargs: fn)
     f.compile_update = True
-    assert f._hand_written_engine().compiled  # type: ignore[union-attr]
+    assert f._engine.ready(f) and f._engine.compiled
     rng = np.random.default_rng(1)
     f.exploration_rate = 0.0
     for _ in range(5):
         f._last_obs = rng.uniform(-1, 1, size=(1, 27)).astype(np.float32)
         f.train(1, 32)
-        assert f._next_greedy is not None and f._next_greedy[0] is f._last_obs
+        cached = f._engine.greedy_action(f._last_obs)
         expected = f.greedy_actions(f._last_obs)
-        np.testing.assert_array_equal(f._next_greedy[1], expected)
+        assert cached is not None
+        np.testing.assert_array_equal(cached, expected)
         np.testing.assert_array_equal(f._sample_action(0)[0], expected)
     # Parameters changed behind its back (as by set_parameters): the cache is not used.
     q = f.q_net.q_net[-1]
     with th.no_grad():
         q.bias.copy_(th.arange(6.0) * 100.0)  # makes action 5 the greedy one
-    assert f._next_greedy[1][0] != 5 or f.greedy_actions(f._last_obs)[0] == 5
+    assert f._engine.greedy_action(f._last_obs) is None  # expired
     np.testing.assert_array_equal(f._sample_action(0)[0], [5])
     # A new observation (a new env step) does not reuse it either.
     f._last_obs = f._last_obs.copy()
@@ -278,7 +279,8 @@ def test_the_uncompiled_engine_reads_each_flat_tensor_it_is_given():
     # Uncompiled, the engine keeps its per-parameter views of a flat tensor between updates;
     # they must be the views of the tensor passed in, not of the one seen before.
     m = trained("cnn")
-    engine = m._hand_written_engine()
+    assert m._engine is not None and m._engine.ready(m)
+    engine = m._engine.fused
     assert engine is not None and not engine.compiled
     storage, idx = m.replay_buffer.storage(), m.replay_buffer.sample_indices(32)
     act = th.zeros((1, 27))
@@ -286,11 +288,19 @@ def test_the_uncompiled_engine_reads_each_flat_tensor_it_is_given():
     def update(eng, flat):
         state = (th.ones_like(flat), [th.zeros(()) for _ in eng.shapes])
         out = eng(
-            flat, state[0], m._flat_target.flat, storage, idx, None, th.tensor(1e-3), state[1], act
+            flat,
+            state[0],
+            m._engine.target.flat,
+            storage,
+            idx,
+            None,
+            th.tensor(1e-3),
+            state[1],
+            act,
         )
         return out[0].item(), flat
 
-    a, b = m._flat.flat.clone(), m._flat.flat.clone() * 1.5
+    a, b = m._engine.flat.flat.clone(), m._engine.flat.flat.clone() * 1.5
     b_fresh = b.clone()
     loss_a, _ = update(engine, a)
     loss_b, b_after = update(engine, b)  # after the engine has seen a
@@ -332,7 +342,7 @@ def _weighted_engines_agree(compile: bool) -> None:
         hand.train(1, 32)
         th.set_rng_state(rng)
         uniform.train(1, 32)
-    assert hand._update_engine is not None and hand._update_engine.compiled == compile
+    assert hand._engine is not None and hand._engine.compiled == compile
     _same_state(auto, hand)
     assert hand.logger.name_to_value["train/loss"] == pytest.approx(
         auto.logger.name_to_value["train/loss"], rel=1e-5

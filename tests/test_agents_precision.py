@@ -35,11 +35,11 @@ def trained(net: str) -> DoubleDQN:
 
 
 def one_update(m: DoubleDQN, mm_dtype, idx):
-    assert m._m_online is not None
+    assert m._engine is not None
     group = m.policy.optimizer.param_groups[0]
     f = FusedUpdate(
-        m._m_online.spec,
-        [tuple(p.shape) for p in m._flat.params],
+        m._engine.spec,
+        [tuple(p.shape) for p in m._engine.flat.params],
         gamma=m.gamma,
         alpha=group["alpha"],
         eps=group["eps"],
@@ -47,12 +47,12 @@ def one_update(m: DoubleDQN, mm_dtype, idx):
         compile=False,
         mm_dtype=mm_dtype,
     )
-    flat, sq = m._flat.flat.clone(), m._flat.square_avg.clone()
-    steps = [th.zeros(()) for _ in m._flat.params]
+    flat, sq = m._engine.flat.flat.clone(), m._engine.flat.square_avg.clone()
+    steps = [th.zeros(()) for _ in m._engine.flat.params]
     loss, _, _ = f(
         flat,
         sq,
-        m._flat_target.flat,
+        m._engine.target.flat,
         m.replay_buffer.storage(),  # type: ignore[union-attr]
         idx,
         None,
@@ -67,7 +67,7 @@ def one_update(m: DoubleDQN, mm_dtype, idx):
 def test_one_bf16_update_stays_within_the_stated_tolerance_of_fp32(net):
     m = trained(net)
     idx = th.randint(m.replay_buffer.size(), (32,), generator=th.Generator().manual_seed(1))  # type: ignore[union-attr]
-    before = m._flat.flat.clone()
+    before = m._engine.flat.flat.clone()
     flat32, sq32, loss32 = one_update(m, None, idx)
     flat16, sq16, loss16 = one_update(m, th.bfloat16, idx)
     step32, step16 = flat32 - before, flat16 - before
@@ -81,8 +81,8 @@ def test_one_bf16_update_stays_within_the_stated_tolerance_of_fp32(net):
     assert float((sq16 - sq32).norm() / sq32.norm()) < STEP_TOL
     # Q-values of a bfloat16 forward are within bfloat16's rounding of float32's.
     x = m.replay_buffer.storage()[0][:256]  # type: ignore[union-attr]
-    q32 = q_forward(m._m_online.spec, m._m_online.params, x)[0]
-    q16 = q_forward(m._m_online.spec, m._m_online.params, x, th.bfloat16)[0]
+    q32 = q_forward(m._engine.spec, m._engine.flat.params, x)[0]
+    q16 = q_forward(m._engine.spec, m._engine.flat.params, x, th.bfloat16)[0]
     assert q16.dtype == th.float32
     q16, q32 = q16.detach(), q32.detach()
     assert float((q16 - q32).abs().max()) <= 2e-2 * float(q32.abs().max())
@@ -105,10 +105,12 @@ def test_bf16_reaches_the_update_engine_where_the_cpu_has_amx(monkeypatch):
         compile_update=True,
         precision="bf16",
     )
-    fused = m._hand_written_engine()
+    assert m._engine is not None and m._engine.ready(m)
+    fused = m._engine.fused
     assert fused is not None and fused.mm_dtype is th.bfloat16
     m.precision = "fp32"
-    fused = m._hand_written_engine()  # a change of precision rebuilds the update
+    assert m._engine.ready(m)  # a change of precision rebuilds the update
+    fused = m._engine.fused
     assert fused is not None and fused.mm_dtype is None
 
 

@@ -26,10 +26,11 @@ truck_lanes.run`` builds the model from the same dataclass through
 Each update runs on one of two engines, the same mathematics (tests compare them):
 
 * SB3's autograd and ``torch.optim.RMSprop``: the reference, for any network and optimizer;
-* :class:`~truck_lanes.agents.manual.FusedUpdate`, the whole update written by hand for the
-  paper's two networks with plain RMSprop (``manual_grad``), as one function that
+* :class:`~truck_lanes.agents.manual.HandWrittenEngine`, the whole update written by hand
+  for the paper's two networks with plain RMSprop (``manual_grad``), as one function that
   ``compile_update`` runs through ``torch.compile`` on a CPU; the compiled call also returns
-  the greedy action for the next step.
+  the greedy action for the next step. ``train()`` reads "engine update, else the autograd
+  loop".
 
 Action selection calls the Q-network directly instead of SB3's ``predict``. Save and load
 go through SB3 (``DoubleDQN.load(path)``).
@@ -54,11 +55,7 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from truck_lanes.agents.buffers import PaperReplayBuffer, TensorBatch
 from truck_lanes.agents.config import TrainConfig
 from truck_lanes.agents.manual import (
-    FlatParams,
-    FusedUpdate,
-    ManualQNet,
-    UnsupportedNet,
-    bind_rmsprop_state,
+    HandWrittenEngine,
     double_q_target,
     huber_loss,
     resolve_precision,
@@ -170,22 +167,14 @@ class DoubleDQN(DQN):
         fuse_next_forward: one online forward over ``cat(s, s')`` in the autograd engine;
             None = decide by size.
         manual_grad: update with the hand-written engine
-            (:class:`~truck_lanes.agents.manual.FusedUpdate`; the same gradients, far fewer
-            ops) where it applies: the paper's networks, plain RMSprop. None = where it
+            (:class:`~truck_lanes.agents.manual.HandWrittenEngine`; the same gradients, far
+            fewer ops) where it applies: the paper's networks, plain RMSprop. None = where it
             applies, False = always autograd, True = raise if the network is unsupported.
         compile_update: run the hand-written engine through ``torch.compile`` (CPU only):
-            the same mathematics, faster after a compile of about 20-40 s at the first
-            update (docs/training.md, "Speed"). Needs a C++ compiler; if compiling fails,
-            training goes on uncompiled with a warning.
-        manual_grad: compute forward and backward passes by hand
-            (:mod:`truck_lanes.agents.manual`; the same gradients, far fewer ops); None = when
-            the network is supported, False = always autograd.
-        compile_update: with the hand-written passes, plain RMSprop and a CPU device, run
             each whole update (batch gather, both forwards, target, backward, RMSprop) as
-            one ``torch.compile``-d function (:class:`~truck_lanes.agents.manual.FusedUpdate`):
-            the same mathematics, about 2.5x faster per update, after a compile of
-            20-40 s at the first update. Needs a C++ compiler; if compiling fails, training
-            goes on uncompiled with a warning.
+            one compiled function, the same mathematics, faster after a compile at the
+            first update (docs/training.md, "Speed"). Needs a C++ compiler; if compiling
+            fails, training goes on uncompiled with a warning.
         precision: "fp32", or "bf16": the hand-written engine's hidden-layer matmuls in
             bfloat16 on the CPU's AMX units, with float32 parameters, RMSprop state, targets
             and loss (:func:`~truck_lanes.agents.manual.q_forward`). Without AMX, float32
@@ -299,20 +288,8 @@ class DoubleDQN(DQN):
         cat = self.fuse_next_forward
         self._cat_next_obs = bool(n_params < FUSE_MAX_PARAMS) if cat is None else bool(cat)
         """The autograd engine's online forward goes over ``cat(s, s')`` (see FUSE_MAX_PARAMS)."""
-        self._m_online: ManualQNet | None = None
-        self._update_engine: FusedUpdate | None = None
-        """The hand-written update, built at the first ``train()`` where it applies."""
-        self._next_greedy: tuple[Any, np.ndarray, int] | None = None
-        if getattr(self, "manual_grad", None) is not False:
-            try:
-                self._m_online = ManualQNet(self.q_net)
-                ManualQNet(self.q_net_target)
-            except UnsupportedNet:
-                if self.manual_grad:
-                    raise
-            else:
-                self._flat = FlatParams(self._m_online.params)
-                self._flat_target = FlatParams(list(self.q_net_target.parameters()))
+        self._engine = HandWrittenEngine.bind(self, getattr(self, "manual_grad", None))
+        """The hand-written update where it applies to the networks (see ``manual_grad``)."""
         self.exploration_rate = self.epsilon_at(self.num_timesteps)
 
     def _online(self, obs: th.Tensor) -> th.Tensor:
@@ -377,7 +354,7 @@ class DoubleDQN(DQN):
         x = th.as_tensor(obs, dtype=th.float32, device=self.device)
         if x.dim() == 1:
             x = x.unsqueeze(0)
-        q = self._m_online.q_values(x) if self._m_online is not None else self._online(x)
+        q = self._engine.q_values(x) if self._engine is not None else self._online(x)
         return q.argmax(dim=1).cpu().numpy()
 
     def _sample_action(
@@ -392,13 +369,9 @@ class DoubleDQN(DQN):
             action = np.array([self.action_space.sample() for _ in range(n_envs)])
         else:
             assert self._last_obs is not None
-            cached = self._next_greedy
-            if (
-                cached is not None
-                and cached[0] is self._last_obs
-                and cached[2] == self._param_version()
-            ):
-                action = cached[1]
+            cached = self._engine.greedy_action(self._last_obs) if self._engine else None
+            if cached is not None:
+                action = cached
             else:
                 action = self.greedy_actions(self._last_obs)  # type: ignore[arg-type]
         return action, action
@@ -471,52 +444,19 @@ class DoubleDQN(DQN):
         optimizer.step()
         return loss, td_abs
 
-    def _param_version(self) -> int:
-        """Grows with every in-place change of the online parameters or their flat storage.
+    def engine_batch(self, batch_size: int) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
+        """A mini-batch for the hand-written engine: (storage, rows, weights, indices).
 
-        (A parameter whose ``.data`` is a view of the flat tensor keeps its own version
-        counter, so both are summed.)
+        With the paper's uniform replay on a CPU, the storage is the whole replay memory and
+        the batch is gathered inside the (compiled) update; otherwise the storage is a
+        sampled batch (see :meth:`_sample`) and the rows are all of it.
         """
-        return self._flat.flat._version + sum(p._version for p in self._flat.params)
-
-    def _hand_written_engine(self) -> FusedUpdate | None:
-        """The hand-written update where it applies (see ``manual_grad``), else None.
-
-        It applies to the nets :class:`~truck_lanes.agents.manual.ManualQNet` supports with
-        plain RMSprop; it runs compiled with ``compile_update`` on a CPU device.
-        """
-        if self._m_online is None:
-            return None
-        # First re-share storage (after copy.deepcopy), then bind the optimizer state to it.
-        self._flat.ensure_bound()
-        self._flat_target.ensure_bound()
-        group = bind_rmsprop_state(self.policy.optimizer, self._flat)
-        if group is None:
-            return None
-        compile = bool(getattr(self, "compile_update", False)) and self.device.type == "cpu"
-        engine = self._update_engine
-        # Models saved before train.precision existed have no attribute: float32.
-        mm_dtype = resolve_precision(getattr(self, "precision", "fp32"))
-        key = (
-            self.gamma,
-            float(group["alpha"]),
-            float(group["eps"]),
-            self.max_grad_norm,
-            compile,
-            mm_dtype,
-        )
-        if engine is None or engine.key() != key:
-            engine = self._update_engine = FusedUpdate(
-                self._m_online.spec,
-                [tuple(p.shape) for p in self._flat.params],
-                gamma=key[0],
-                alpha=key[1],
-                eps=key[2],
-                max_grad_norm=key[3],
-                compile=compile,
-                mm_dtype=mm_dtype,
-            )
-        return engine
+        buffer = self.replay_buffer
+        if self.device.type == "cpu" and _samples_uniformly(buffer):
+            assert isinstance(buffer, PaperReplayBuffer)
+            return buffer.storage(), buffer.sample_indices(batch_size), None, None
+        batch, weights, indices = self._sample(batch_size)
+        return batch, th.arange(batch.observations.shape[0], device=self.device), weights, indices
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
         """Do ``gradient_steps`` Double DQN updates on mini-batches from the replay buffer.
@@ -528,75 +468,24 @@ class DoubleDQN(DQN):
         ``replay_buffer.update_priorities(indices, td_abs)``.
         """
         self._update_learning_rate(self.policy.optimizer)
-        engine = self._hand_written_engine()
+        engine = self._engine
         loss = th.zeros(())
-        if engine is None:
+        if engine is not None and engine.ready(self):
+            if gradient_steps > 0:
+                loss, _ = engine.update(self, gradient_steps, batch_size)
+        else:
             for _ in range(gradient_steps):
                 batch, weights, indices = self._sample(batch_size)
                 loss, td_abs = self._autograd_update(batch, weights)
                 if weights is not None:
                     self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
-        elif gradient_steps > 0:
-            loss = self._hand_written_updates(engine, gradient_steps, batch_size)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/loss", loss.item())
-
-    def _hand_written_updates(
-        self, engine: FusedUpdate, gradient_steps: int, batch_size: int
-    ) -> th.Tensor:
-        """``gradient_steps`` updates with ``engine``; returns the last loss."""
-        optimizer = self.policy.optimizer
-        flat, target = self._flat, self._flat_target
-        lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
-        steps = [optimizer.state[p]["step"] for p in flat.params]
-        last_obs = self._last_obs
-        one_obs = (1, *flat_obs_shape(self.observation_space))
-        # The next step's greedy action comes with the update only where that is cheaper than
-        # a separate forward on demand: compiled. Uncompiled, _sample_action computes it when
-        # an exploiting step needs it.
-        act_obs = (
-            (
-                th.as_tensor(last_obs, dtype=th.float32, device=self.device)
-                if isinstance(last_obs, np.ndarray) and last_obs.shape == one_obs
-                else th.zeros(one_obs, device=self.device)
-            )
-            if engine.compiled
-            else None
-        )
-        buffer = self.replay_buffer
-        uniform_storage = _samples_uniformly(buffer) and self.device.type == "cpu"
-        if uniform_storage:
-            assert isinstance(buffer, PaperReplayBuffer)
-            storage = buffer.storage()
-        for _ in range(gradient_steps):
-            if uniform_storage:
-                # The batch is gathered inside the (compiled) update, from the whole storage.
-                idx = buffer.sample_indices(batch_size)  # type: ignore[union-attr]
-                weights, indices = None, None
-            else:
-                batch, weights, indices = self._sample(batch_size)
-                storage = batch
-                idx = th.arange(batch.observations.shape[0], device=self.device)
-            loss, td_abs, action = engine(
-                flat.flat, flat.square_avg, target.flat, storage, idx, weights, lr, steps, act_obs
-            )
-            if weights is not None:
-                self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
-        # The greedy action for the next step, valid while neither the observation nor the
-        # parameters change.
-        self._next_greedy = (
-            None if action is None else (last_obs, action.cpu().numpy(), self._param_version())
-        )
-        return loss
+        self.logger.record("train/loss", loss.mean().item())
 
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
             "_cat_next_obs",
-            "_m_online",
-            "_flat",
-            "_flat_target",
-            "_update_engine",
-            "_next_greedy",
+            "_engine",
         ]
