@@ -710,7 +710,7 @@ class HandWrittenEngine:
             self.spec = online.spec
             params = online.params
         else:
-            self.spec = q_net.spec
+            self.spec = getattr(q_net, "spec")  # noqa: B009 (an EnsembleQNet, duck-typed)
             params = list(q_net.parameters())
         self.members = members
         self.flat = FlatParams(params, members)
@@ -826,7 +826,7 @@ class HandWrittenEngine:
         lr = th.tensor(optimizer.param_groups[0]["lr"], dtype=th.float32)
         steps = [optimizer.state[p]["step"] for p in flat.params]
         last_obs = model._last_obs
-        obs_dim = int(model.observation_space.shape[0])  # type: ignore[attr-defined]
+        obs_dim = int(model.observation_space.shape[0])
         # The next step's greedy action comes with the update only where that is cheaper
         # than a separate forward on demand: compiled. Uncompiled, the model computes it when
         # an exploiting step needs it.
@@ -862,5 +862,5 @@ class HandWrittenEngine:
         """
         cached = self._next_greedy
         if cached is not None and cached[0] is obs and cached[2] == self.version():
-            return cached[1]  # type: ignore[no-any-return]
+            return cached[1]
         return None
