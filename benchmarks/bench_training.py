@@ -32,6 +32,7 @@ action comes from the update; by default ε ≈ 1 (the first steps after learnin
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import sys
@@ -48,9 +49,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 import truck_lanes  # noqa: F401
 from truck_lanes.agents import SB3Policy
 from truck_lanes.agents.config import RunConfig
-from truck_lanes.agents.dqn import paper_policy_kwargs
-from truck_lanes.agents.networks import net_policy_kwargs
-from truck_lanes.agents.training import make_env, make_model
+from truck_lanes.agents.training import make_env, make_model, policy_kwargs
 from truck_lanes.agents.vec_env import wrap_single_env
 from truck_lanes.envs.evaluation import evaluate
 from truck_lanes.run import CONFIG_PATH
@@ -113,29 +112,20 @@ def run_config(net: str, learning_starts: int, *overrides: str) -> RunConfig:
 
 
 def stock_dqn(cfg: RunConfig, env: Any) -> DQN:
-    """SB3's own DQN with the config's hyperparameters, network and RMSProp."""
-    t = cfg.train
-    policy_kwargs = paper_policy_kwargs(
-        net_policy_kwargs(cfg.net.name, hidden=cfg.net.hidden, impl=cfg.net.conv_impl),  # type: ignore[arg-type]
-        rmsprop_alpha=t.rmsprop_alpha,
-        rmsprop_eps=t.rmsprop_eps,
-    )
+    """SB3's own DQN with the config's hyperparameters, network and RMSProp.
+
+    The arguments are the ones ``make_model`` gives DoubleDQN, where stock DQN has them,
+    except ``max_grad_norm``: stock DQN keeps its default clipping (as shipped).
+    """
+    accepted = set(inspect.signature(DQN).parameters) - {"max_grad_norm"}
+    kwargs = {k: v for k, v in cfg.train.algorithm_kwargs().items() if k in accepted}
     return DQN(
         "MlpPolicy",
         env,
-        learning_rate=t.learning_rate,
-        buffer_size=t.buffer_size,
-        learning_starts=t.learning_starts,
-        batch_size=t.batch_size,
-        gamma=t.gamma,
-        train_freq=t.train_freq,
-        gradient_steps=t.gradient_steps,
-        target_update_interval=t.target_update_interval,
+        **kwargs,
         # SB3's schedule is a fraction of the run: 1 → 0.1 within the timed steps.
         exploration_fraction=0.25,
-        exploration_initial_eps=t.exploration_initial_eps,
-        exploration_final_eps=t.exploration_final_eps,
-        policy_kwargs=policy_kwargs,
+        policy_kwargs=policy_kwargs(cfg),
         seed=cfg.seed,
         device=cfg.device,
     )

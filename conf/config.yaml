@@ -9,6 +9,8 @@ defaults:
   - env: highway
   # Uniform replay (the paper) or prioritized (replay=per, docs/training.md).
   - replay: uniform
+  # Double DQN (the paper) or an ensemble of them (algo=ensemble, docs/ensemble.md).
+  - algo: dqn
   # The paper's run length for this agent/net pair (3M steps for Agent2-FCNN).
   - optional agent_net: ${agent}_${net}
   - experiment: null

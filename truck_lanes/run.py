@@ -2,8 +2,8 @@
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
 hyperparameters (docs/training.md). Config groups (``conf/``): ``agent`` (agent1, agent2),
-``net`` (fcnn, cnn), ``env`` (highway, overtake), ``replay`` (uniform, per; docs/training.md)
-and ``experiment`` (e.g. ``smoke``, a tiny run).
+``net`` (fcnn, cnn), ``env`` (highway, overtake), ``replay`` (uniform, per; docs/training.md),
+``algo`` (dqn, ensemble; docs/ensemble.md) and ``experiment`` (e.g. ``smoke``, a tiny run).
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
 
@@ -135,6 +135,8 @@ def help_text() -> str:
         "agent": "the agent, i.e. its action space",
         "net": "the Q-network",
         "env": "the scenario",
+        "replay": "the replay memory: uniform (the paper) or prioritized",
+        "algo": "the algorithm: Double DQN, or an ensemble of them (docs/ensemble.md)",
         "experiment": "a preset: the paper's sweeps, or smoke (a tiny run)",
         "hydra/launcher": "how a -m sweep runs its jobs (docs/sweeps.md)",
     }

@@ -10,7 +10,7 @@ The defaults are the paper's (Table II of Hoel et al. 2018, docs/training.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from truck_lanes import ENV_IDS
@@ -18,6 +18,7 @@ from truck_lanes.envs import AGENTS, SCENARIOS
 
 NETS = ("fcnn", "cnn")
 REPLAYS = ("uniform", "per")
+ALGOS = ("dqn", "ensemble")
 
 
 def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
@@ -143,6 +144,21 @@ class TrainConfig:
     matmuls in bfloat16 on AMX, with float32 weights, optimizer state and loss; float32
     with a warning on a CPU without AMX). See docs/training.md, "Speed"."""
 
+    RUN_ONLY = ("total_timesteps",)
+    """Fields of the run, not of the algorithm."""
+    OPTIMIZER = ("rmsprop_alpha", "rmsprop_eps")
+    """Fields of the optimizer (they reach it through the policy's ``optimizer_kwargs``)."""
+
+    def algorithm_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :class:`~truck_lanes.agents.dqn.DoubleDQN` set here.
+
+        Every field but :attr:`RUN_ONLY` and :attr:`OPTIMIZER`, by its own name: the one
+        place where the dataclass meets the algorithm's signature (a test checks each name
+        is one of DoubleDQN's arguments).
+        """
+        skip = (*self.RUN_ONLY, *self.OPTIMIZER)
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+
     def __post_init__(self) -> None:
         _allowed("train.precision", self.precision, ("fp32", "bf16"))
         for name in (
@@ -197,6 +213,30 @@ class ReplayConfig:
 
 
 @dataclass
+class AlgoConfig:
+    """Which algorithm: the paper's Double DQN, or an ensemble of them (docs/ensemble.md).
+
+    ``algo=ensemble`` also sets ε to 0 (``train.exploration_*_eps``: the acting member's
+    greedy action is the exploration, as in Hoel et al. 2020).
+    """
+
+    name: str = "dqn"
+    """"dqn" (Double DQN, the paper) or "ensemble" (K randomized-prior Double DQNs)."""
+    n_members: int = 10
+    """K, the ensemble's members (>= 2; Hoel et al. 2020: 10). Unused by dqn."""
+    prior_scale: float = 90.0
+    """β in Q_k = f_k + β·p_k, the weight of each member's fixed random prior network
+    (>= 0; docs/ensemble.md, "The prior scale β"). Unused by dqn."""
+
+    def __post_init__(self) -> None:
+        _allowed("algo.name", self.name, ALGOS)
+        if self.n_members < 2:
+            raise ValueError(f"algo.n_members={self.n_members!r} is out of range: allowed >= 2")
+        if not self.prior_scale >= 0.0:
+            raise ValueError(f"algo.prior_scale={self.prior_scale!r} is out of range: allowed >= 0")
+
+
+@dataclass
 class EvalConfig:
     """Periodic greedy evaluation (docs/environments.md, "Policies and evaluation")."""
 
@@ -225,6 +265,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
     safety: bool = False
@@ -251,3 +292,8 @@ class RunConfig:
         _positive("progress_interval_s", self.progress_interval_s)
         if self.seed < 0:
             raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.algo.name == "ensemble" and self.replay.name != "uniform":
+            raise ValueError(
+                f"replay={self.replay.name!r} with algo=ensemble: the ensemble's members sample "
+                "uniformly from their masks; choose replay=uniform"
+            )

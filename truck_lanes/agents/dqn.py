@@ -349,6 +349,14 @@ class DoubleDQN(DQN):
             th._foreach_lerp_(target, online, self.tau)
 
     @th.no_grad()
+    def q_values(self, obs: np.ndarray | th.Tensor) -> th.Tensor:
+        """(B, n_actions) Q-values of the online net for a (B, obs_dim) batch."""
+        x = th.as_tensor(obs, dtype=th.float32, device=self.device)
+        if x.dim() == 1:
+            x = x.unsqueeze(0)
+        return self._engine.q_values(x) if self._engine is not None else self._online(x)
+
+    @th.no_grad()
     def greedy_actions(self, obs: np.ndarray | th.Tensor) -> np.ndarray:
         """Greedy actions of the online net for a (B, obs_dim) batch."""
         x = th.as_tensor(obs, dtype=th.float32, device=self.device)

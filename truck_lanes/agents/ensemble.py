@@ -40,7 +40,7 @@ from truck_lanes.agents.manual import ManualQNet, q_forward
 
 DEFAULT_MEMBERS = 10
 """K, the members of the author's ensemble (Hoel et al. 2020)."""
-DEFAULT_PRIOR_SCALE = 1.0
+DEFAULT_PRIOR_SCALE = 90.0
 """β for this package's reward scale (docs/ensemble.md, "The prior scale β")."""
 MASK_PROBABILITY = 0.5
 """Chance that a stored transition is given to a member (Hoel et al. 2020, ``adding_prob``)."""
@@ -213,7 +213,7 @@ class MaskedReplayBuffer(PaperReplayBuffer):
 
     def member_sizes(self) -> np.ndarray:
         """(K,) the number of stored transitions each member sees."""
-        return self.masks[: self._upper()].sum(axis=0)  # type: ignore[no-any-return]
+        return self.masks[: self._upper()].sum(axis=0)
 
     def sample_member_indices(self, batch_size: int) -> th.Tensor:
         """(K, B) rows into :meth:`storage`: row k uniform among member k's transitions.
@@ -340,7 +340,7 @@ class EnsembleDQN(DoubleDQN):
     def greedy_actions(self, obs: np.ndarray | th.Tensor) -> np.ndarray:
         """The acting member's greedy actions for a (B, obs_dim) batch (training)."""
         q = self.member_q_values(obs)[self.active_member]
-        return q.argmax(dim=1).cpu().numpy()  # type: ignore[no-any-return]
+        return q.argmax(dim=1).cpu().numpy()
 
     def _sample_action(
         self,
@@ -376,9 +376,7 @@ class EnsembleDQN(DoubleDQN):
 
     # ----------------------------------------------------------------- learning
 
-    def engine_batch(
-        self, batch_size: int
-    ) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
+    def engine_batch(self, batch_size: int) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
         """The whole storage and (K, B) rows: each member's mini-batch from its mask."""
         buffer = self.replay_buffer
         assert isinstance(buffer, MaskedReplayBuffer)

@@ -7,6 +7,7 @@ forward of the Q-network per call. :func:`load_policy` loads a ``.zip`` checkpoi
 
 from __future__ import annotations
 
+import json
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import torch as th
 from stable_baselines3 import DQN
 
 from truck_lanes.agents.dqn import DoubleDQN
+from truck_lanes.agents.ensemble import EnsembleDQN
 
 AGENT_BY_N_ACTIONS = {3: "agent1", 6: "agent2"}
 """The action-space size identifies the agent (docs/environments.md)."""
@@ -57,9 +59,22 @@ class SB3Policy:
         x = th.as_tensor(np.asarray(obs, dtype=np.float32), device=self._device)
         if x.dim() == 1:
             x = x.unsqueeze(0)
-        q_net = self.model.q_net
-        q = q_net.q_net(q_net.features_extractor(x))
+        if isinstance(self.model, DoubleDQN):
+            q = self.model.q_values(x)  # an ensemble's: the mean over its members
+        else:
+            q_net = self.model.q_net
+            q = q_net.q_net(q_net.features_extractor(x))
         return q.argmax(dim=1).cpu().numpy().astype(np.int64)
+
+
+def model_class(path: Path) -> type[DoubleDQN]:
+    """The algorithm class a model zip was saved by: EnsembleDQN or DoubleDQN."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            data = json.loads(zf.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return DoubleDQN  # its loader names what is wrong with the file
+    return EnsembleDQN if isinstance(data, dict) and "n_members" in data else DoubleDQN
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
@@ -82,7 +97,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
     if not zipfile.is_zipfile(p):
         raise ValueError(f"policy checkpoint {p} is not an SB3 .zip file")
     try:
-        model = DoubleDQN.load(p, device=device)
+        model = model_class(p).load(p, device=device)
     except Exception as exc:  # SB3 raises many kinds; name the file in one clear error.
         raise ValueError(f"could not load policy checkpoint {p}: {exc}") from exc
     name = p.parent.name + "/" + p.stem if p.parent.name else p.stem

@@ -48,6 +48,7 @@ from truck_lanes.agents.checkpoints import (
 )
 from truck_lanes.agents.config import RunConfig
 from truck_lanes.agents.dqn import DoubleDQN, paper_policy_kwargs
+from truck_lanes.agents.ensemble import EnsembleDQN
 from truck_lanes.agents.networks import net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
 from truck_lanes.agents.vec_env import wrap_single_env
@@ -96,58 +97,56 @@ def make_env(cfg: RunConfig) -> gym.Env:
     return env
 
 
-def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQN:
-    """A fresh :class:`DoubleDQN` with the configured network and hyperparameters.
-
-    Args:
-        cfg: the run's configuration (``cfg.train`` defaults to the paper's hyperparameters).
-        env: the training env.
-        **overrides: further ``DoubleDQN`` arguments, over the configured ones (benchmarks
-            and tests, e.g. ``manual_grad=False``).
-    """
-    t = cfg.train
-    policy_kwargs = paper_policy_kwargs(
+def policy_kwargs(cfg: RunConfig) -> dict[str, Any]:
+    """SB3 ``policy_kwargs`` of the configured network with the configured RMSprop."""
+    return paper_policy_kwargs(
         net_policy_kwargs(
             cfg.net.name,
             hidden=cfg.net.hidden,
             n_filters=cfg.net.n_filters,
             impl=cfg.net.conv_impl,  # type: ignore[arg-type]  # validated by NetConfig
         ),
-        rmsprop_alpha=t.rmsprop_alpha,
-        rmsprop_eps=t.rmsprop_eps,
+        rmsprop_alpha=cfg.train.rmsprop_alpha,
+        rmsprop_eps=cfg.train.rmsprop_eps,
     )
-    replay: dict[str, Any] = {}
+
+
+def model_class(cfg: RunConfig) -> type[DoubleDQN]:
+    """The algorithm class of ``cfg.algo``: DoubleDQN or EnsembleDQN."""
+    return EnsembleDQN if cfg.algo.name == "ensemble" else DoubleDQN
+
+
+def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQN:
+    """A fresh model of ``cfg.algo`` with the configured network and hyperparameters.
+
+    The hyperparameters come from :meth:`TrainConfig.algorithm_kwargs`, by field name.
+
+    Args:
+        cfg: the run's configuration (``cfg.train`` defaults to the paper's hyperparameters).
+        env: the training env.
+        **overrides: further model arguments, over the configured ones (benchmarks
+            and tests, e.g. ``manual_grad=False``).
+    """
+    extra: dict[str, Any] = {}
     if cfg.replay.name == "per":
         r = cfg.replay
-        replay["replay_buffer_class"] = PrioritizedReplayBuffer
-        replay["replay_buffer_kwargs"] = dict(
+        extra["replay_buffer_class"] = PrioritizedReplayBuffer
+        extra["replay_buffer_kwargs"] = dict(
             alpha=r.alpha, beta0=r.beta0, beta_steps=r.beta_steps, eps=r.eps
         )
+    if cfg.algo.name == "ensemble":
+        extra.update(n_members=cfg.algo.n_members, prior_scale=cfg.algo.prior_scale)
     kwargs: dict[str, Any] = dict(
         policy="MlpPolicy",
         env=env,
-        learning_rate=t.learning_rate,
-        buffer_size=t.buffer_size,
-        learning_starts=t.learning_starts,
-        batch_size=t.batch_size,
-        gamma=t.gamma,
-        train_freq=t.train_freq,
-        gradient_steps=t.gradient_steps,
-        target_update_interval=t.target_update_interval,
-        exploration_steps=t.exploration_steps,
-        exploration_initial_eps=t.exploration_initial_eps,
-        exploration_final_eps=t.exploration_final_eps,
-        max_grad_norm=t.max_grad_norm,
-        drop_last_transition=t.drop_last_transition,
-        compile_update=t.compile_update,
-        precision=t.precision,
-        policy_kwargs=policy_kwargs,
+        **cfg.train.algorithm_kwargs(),
+        policy_kwargs=policy_kwargs(cfg),
         seed=cfg.seed,
         device=cfg.device,
         verbose=cfg.verbose,
-        **replay,
+        **extra,
     )
-    return DoubleDQN(**{**kwargs, **overrides})
+    return model_class(cfg)(**{**kwargs, **overrides})
 
 
 @dataclass(frozen=True)
@@ -448,7 +447,7 @@ def _train(
         loaded = load_checkpoint(
             point,
             # force_reset: a new process cannot continue the killed one's episode.
-            lambda p: DoubleDQN.load(p, env=env, device=cfg.device, force_reset=True),
+            lambda p: model_class(cfg).load(p, env=env, device=cfg.device, force_reset=True),
         )
         model, point = loaded.model, loaded.point
         for note in loaded.notes:
@@ -481,7 +480,7 @@ def _train(
         truck_lanes_version=truck_lanes.__version__,
         git_commit=sha,
         # Readers such as experiments/ tell a PER or shielded run from a grid run by these.
-        extra={"replay": cfg.replay.name, "safety": bool(cfg.safety)},
+        extra={"replay": cfg.replay.name, "safety": bool(cfg.safety), "algo": cfg.algo.name},
     )
     wall_before = 0.0
     if previous is not None:
@@ -513,8 +512,9 @@ def _train(
     interrupt_cb = InterruptCallback()
     start = model.num_timesteps
     remaining = total - start
+    algo = f" ensemble of {cfg.algo.n_members}" if cfg.algo.name == "ensemble" else ""
     out(
-        f"training {cfg.agent.name}-{cfg.net.name} on {cfg.env.name}, seed {cfg.seed}: "
+        f"training {cfg.agent.name}-{cfg.net.name}{algo} on {cfg.env.name}, seed {cfg.seed}: "
         f"{remaining:,} of {total:,} steps to go; run dir {run_dir}; {code_version()}"
     )
     try:
