@@ -35,8 +35,18 @@ class UserError(Exception):
     """An input the user can fix; the message says what and how."""
 
 
-def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int = 0) -> Policy:
+def build_policy(
+    spec: str,
+    scenario: str,
+    agent: str | None = None,
+    seed: int = 0,
+    uncertainty: str | None = None,
+    threshold: float = 0.02,
+) -> Policy:
     """``reference``, ``stay``, ``random``, or a path to a trained model ``.zip``.
+
+    ``uncertainty`` (``mean`` or ``cv``, with ``threshold``) chooses an ensemble model's
+    rule (docs/ensemble.md); it is refused for anything else.
 
     Raises:
         FileNotFoundError: A model path that does not exist.
@@ -45,7 +55,12 @@ def build_policy(spec: str, scenario: str, agent: str | None = None, seed: int =
     if is_model_path(spec):
         from truck_lanes.agents.policy import load_policy  # lazy: torch, SB3
 
-        return load_policy(spec)
+        return load_policy(spec, uncertainty=uncertainty, threshold=threshold)
+    if uncertainty is not None:
+        raise ValueError(
+            f"uncertainty={uncertainty!r} needs an ensemble model (policy=<ensemble .zip>), "
+            f"not policy={spec}"
+        )
     return make_policy(spec, scenario, agent, seed=seed)
 
 

@@ -7,6 +7,7 @@ Examples::
     python -m truck_lanes.evaluate policy=random agent=agent2
     python -m truck_lanes.evaluate policy=results/runs/highway/agent2-cnn/seed0/final_model.zip
     python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
+    python -m truck_lanes.evaluate policy=ensemble.zip uncertainty=cv threshold=0.02
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
@@ -77,6 +78,11 @@ class EvaluateConfig:
     """Show a progress line on a terminal."""
     safety: bool = False
     """Run the policy under the safety layer (``safety=on``, docs/safety.md)."""
+    uncertainty: str | None = None
+    """An ensemble model's rule: ``mean`` (highest mean Q) or ``cv`` (the c_v rule with its
+    fallback, docs/ensemble.md); default: the mean Q."""
+    threshold: float = 0.02
+    """The ``cv`` rule's largest coefficient of variation of an action [-]."""
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
@@ -105,6 +111,10 @@ def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path,
         model = Path(cfg.policy)
         run = "_".join(model.resolve().parent.parts[-3:])
         name = f"{run}_{model.stem}"
+        if cfg.uncertainty:
+            name += f"_{cfg.uncertainty}" + (
+                f"{cfg.threshold:g}" if cfg.uncertainty == "cv" else ""
+            )
     else:
         name = cfg.policy if cfg.policy != "random" else f"random-{cfg.agent or 'agent2'}"
     out = Path(cfg.out_dir)
@@ -143,7 +153,10 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     if cfg.n_episodes < 1:
         raise ValueError(f"n_episodes={cfg.n_episodes!r} is out of range: allowed >= 1")
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
-    policy = build_policy(cfg.policy, scenario, cfg.agent)
+    policy = build_policy(
+        cfg.policy, scenario, cfg.agent, uncertainty=cfg.uncertainty, threshold=cfg.threshold
+    )
+    rule_policy = policy
     if cfg.out is None:
         out = Path(cfg.out_dir)
         try:
@@ -172,9 +185,21 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         "seed_base": cfg.seed_base,
         "sim": repr(sim) if sim else "",
         "safety": cfg.safety,
+        "uncertainty": cfg.uncertainty or "",
+        "threshold": cfg.threshold if cfg.uncertainty == "cv" else "",
         "reference_collision_free": result.reference_collision_free,
         **result.as_row(),
     }
+    per_episode: dict[str, Any] = {}
+    fallbacks = getattr(rule_policy, "fallbacks", None)
+    if fallbacks is not None and len(fallbacks) == cfg.n_episodes:
+        per_episode = {"fallbacks": fallbacks, "max_cv": rule_policy.max_cv}  # type: ignore[attr-defined]
+        row["fallbacks_per_episode"] = float(np.mean(fallbacks))
+        row["episodes_with_fallback"] = float(np.mean(fallbacks > 0))
+        print(
+            f"  fallbacks / ep. {row['fallbacks_per_episode']:.3f} "
+            f"(in {100 * row['episodes_with_fallback']:.1f} % of the episodes)"
+        )
     pd.DataFrame([row]).to_csv(summary_path, index=False)
     ep = result.episodes
     pd.DataFrame(
@@ -186,6 +211,7 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
             "collision": ep.collided,
             "off_road": ep.off_road,
             "near_collisions": ep.near_collisions,
+            **per_episode,
         }
     ).to_csv(episodes_path, index=False)
     print(f"wrote {summary_path} and {episodes_path}")

@@ -67,6 +67,10 @@ class RenderConfig:
     """SimParams overrides, on top of a model's training env, e.g. {idm: {T: 1.2}}."""
     force: bool = False
     """Render even when env/sim change what the model sees (its observation)."""
+    uncertainty: str | None = None
+    """An ensemble model's rule: ``mean`` or ``cv`` (docs/ensemble.md); default: mean Q."""
+    threshold: float = 0.02
+    """The ``cv`` rule's largest coefficient of variation of an action [-]."""
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
 
@@ -88,6 +92,9 @@ class EpisodeSummary:
     """Whether the episode ended in a collision."""
     off_road: bool
     """Whether the episode ended by a lane change off the road."""
+    infos: tuple[dict[str, Any], ...] = ()
+    """The env's ``info`` of each step; with an ensemble's rule, plus ``cv`` (c_v of the
+    executed action) and ``fallback`` (whether the decision fell back)."""
 
 
 def record_episode(
@@ -122,9 +129,18 @@ def record_episode(
         bsim, rows = env.unwrapped.sim, np.zeros(1, dtype=np.int64)  # type: ignore[attr-defined]
         frames = [env.render()]
         steps, done = 0, False
+        infos: list[dict[str, Any]] = []
         while not done and (max_steps is None or steps < max_steps):
             action = policy.act(obs[None], bsim, rows)
             obs, _, terminated, truncated, info = env.step(int(action[0]))
+            last_cv = getattr(policy, "last_cv", None)
+            if last_cv is not None:
+                info = {
+                    **info,
+                    "cv": float(last_cv[0]),
+                    "fallback": bool(policy.last_fallback[0]),  # type: ignore[attr-defined]
+                }
+            infos.append(info)
             frames.append(env.render())
             steps += 1
             done = terminated or truncated
@@ -136,6 +152,7 @@ def record_episode(
         mean_speed=float(info["mean_speed"]),
         collision=bool(info["collision"]),
         off_road=bool(info["off_road"]),
+        infos=tuple(infos),
     )
     return frames, summary  # type: ignore[return-value]
 
@@ -212,7 +229,14 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
             "episode"
         )
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
-    policy = build_policy(cfg.policy, scenario, cfg.agent, seed=cfg.seed)
+    policy = build_policy(
+        cfg.policy,
+        scenario,
+        cfg.agent,
+        seed=cfg.seed,
+        uncertainty=cfg.uncertainty,
+        threshold=cfg.threshold,
+    )
     announce_compile()
     frames, summary = record_episode(
         scenario, policy, seed=cfg.seed, max_steps=cfg.max_steps, sim=sim

@@ -1,8 +1,11 @@
 """Trained models as evaluation policies (the ``Policy`` protocol of docs/CONTRACTS.md).
 
 :class:`SB3Policy` wraps a trained SB3 Q-learning model and acts greedily, one batched
-forward of the Q-network per call. :func:`load_policy` loads a ``.zip`` checkpoint written by
-:class:`~truck_lanes.agents.dqn.DoubleDQN` (or stock SB3 DQN) and wraps it.
+forward of the Q-network per call (an ensemble: on the mean Q of its members).
+:class:`UncertaintyPolicy` acts for an :class:`~truck_lanes.agents.ensemble.EnsembleDQN` by
+the author's uncertainty rule (:func:`cv_rule`, docs/ensemble.md). :func:`load_policy` loads a
+``.zip`` checkpoint written by :class:`~truck_lanes.agents.dqn.DoubleDQN`,
+:class:`~truck_lanes.agents.ensemble.EnsembleDQN` (or stock SB3 DQN) and wraps it.
 """
 
 from __future__ import annotations
@@ -77,12 +80,17 @@ def model_class(path: Path) -> type[DoubleDQN]:
     return EnsembleDQN if isinstance(data, dict) and "n_members" in data else DoubleDQN
 
 
-def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
+def load_policy(
+    path: str | Path, device: str = "cpu", uncertainty: str | None = None, threshold: float = 0.02
+) -> SB3Policy | UncertaintyPolicy:
     """Load a checkpoint as a greedy :class:`SB3Policy`.
 
     Args:
         path: a ``model_<steps>.zip``, ``best_model.zip`` or ``final_model.zip``.
         device: torch device for the network.
+        uncertainty: for an ensemble, "mean" or "cv" (:class:`UncertaintyPolicy`); None =
+            the greedy :class:`SB3Policy` (an ensemble's mean Q). Refused for other models.
+        threshold: the cv rule's threshold.
 
     Returns:
         The policy, named after the file.
@@ -101,4 +109,115 @@ def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
     except Exception as exc:  # SB3 raises many kinds; name the file in one clear error.
         raise ValueError(f"could not load policy checkpoint {p}: {exc}") from exc
     name = p.parent.name + "/" + p.stem if p.parent.name else p.stem
+    if uncertainty is not None:
+        if not isinstance(model, EnsembleDQN):
+            raise ValueError(
+                f"uncertainty={uncertainty!r} needs an ensemble model (algo=ensemble); "
+                f"{p} is a single network"
+            )
+        return UncertaintyPolicy(model, uncertainty, threshold, name=name)
     return SB3Policy(model, name=name)
+
+
+UNCERTAINTY_RULES = ("mean", "cv")
+"""``evaluate uncertainty=``: the highest mean Q, or the coefficient-of-variation rule."""
+
+
+def cv_rule(q_members: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The author's rule (Hoel et al. 2020) on the members' Q-values of a batch.
+
+    c_v(s, a) = std_k Q_k(s, a) / |mean_k Q_k(s, a)| (the population std over the K
+    members). The action is the one of the highest mean Q whose c_v is at most
+    ``threshold``; where no action is, the decision falls back.
+
+    Args:
+        q_members: (K, B, n_actions) Q-values.
+        threshold: the largest c_v an action may have.
+
+    Returns:
+        ``(actions, fallback, cv)``: (B,) the chosen actions (the highest-mean action
+        where the decision falls back), (B,) bool where no action passes, and (B, n_actions)
+        the c_v of every action.
+    """
+    q = np.asarray(q_members, dtype=np.float64)
+    mean = q.mean(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cv = q.std(axis=0) / np.abs(mean)
+    cv = np.where(np.isnan(cv), np.inf, cv)  # 0/0: no certainty to claim
+    ranked_mean = np.where(cv <= threshold, mean, -np.inf)
+    fallback = np.asarray(~np.isfinite(ranked_mean).any(axis=1))
+    actions = np.where(fallback, mean.argmax(axis=1), ranked_mean.argmax(axis=1))
+    return actions.astype(np.int64), fallback, cv
+
+
+class UncertaintyPolicy:
+    """An ensemble's policy with its uncertainty, for the evaluation harness and renders.
+
+    ``rule="mean"``: the action of the highest mean Q over the members. ``rule="cv"``: the
+    author's rule (:func:`cv_rule`); a decision with no action under ``threshold`` takes the
+    fallback, staying in the lane at the IDM's speed
+    (:func:`~truck_lanes.envs.safety.idm_fallback_actions`).
+
+    Args:
+        model: the ensemble.
+        rule: "mean" or "cv".
+        threshold: the largest c_v of an action the cv rule takes.
+        name: a name for reports.
+
+    Attributes:
+        fallbacks: (rows,) fallbacks per simulator row, since the last new simulator.
+        max_cv: (rows,) per row, the largest c_v of the highest-mean action.
+        last_cv: (B,) c_v of the executed actions of the last call.
+        last_fallback: (B,) whether each decision of the last call fell back.
+    """
+
+    def __init__(
+        self,
+        model: EnsembleDQN,
+        rule: str = "mean",
+        threshold: float = 0.02,
+        name: str = "ensemble",
+    ) -> None:
+        if rule not in UNCERTAINTY_RULES:
+            raise ValueError(
+                f"uncertainty={rule!r} is not allowed: choose one of {list(UNCERTAINTY_RULES)}"
+            )
+        if not threshold > 0:
+            raise ValueError(f"threshold={threshold!r} is out of range: allowed > 0")
+        self.model = model
+        self.rule = rule
+        self.threshold = float(threshold)
+        self.name = name if rule == "mean" else f"{name}+cv{threshold:g}"
+        self.agent = AGENT_BY_N_ACTIONS[int(model.action_space.n)]  # type: ignore[attr-defined]
+        self.fallbacks = np.zeros(0, dtype=np.int64)
+        self.max_cv = np.zeros(0)
+        self.last_cv = np.zeros(0)
+        self.last_fallback = np.zeros(0, dtype=bool)
+        self._sim: Any = None
+
+    def act(self, obs: np.ndarray, sim: Any = None, rows: np.ndarray | None = None) -> np.ndarray:
+        """Actions for a (B, 27) batch of ``rows`` of ``sim`` (the fallback needs both)."""
+        q = self.model.member_q_values(np.asarray(obs, dtype=np.float32)).cpu().numpy()
+        actions, fallback, cv = cv_rule(q, self.threshold)
+        best = q.mean(axis=0).argmax(axis=1)
+        if self.rule == "mean":
+            actions, fallback = best.astype(np.int64), np.zeros_like(fallback)
+        elif fallback.any():
+            if sim is None or rows is None:
+                raise ValueError("the cv rule's fallback needs the simulator and its rows")
+            from truck_lanes.envs.safety import idm_fallback_actions
+
+            actions = actions.copy()
+            actions[fallback] = idm_fallback_actions(self.agent, sim, np.asarray(rows)[fallback])
+        n = len(actions)
+        self.last_cv = cv[np.arange(n), actions]
+        self.last_fallback = fallback
+        if sim is not None and rows is not None:
+            if sim is not self._sim:
+                self._sim = sim
+                self.fallbacks = np.zeros(sim.batch_size, dtype=np.int64)
+                self.max_cv = np.zeros(sim.batch_size)
+            rows = np.asarray(rows)
+            self.fallbacks[rows] += fallback
+            self.max_cv[rows] = np.maximum(self.max_cv[rows], cv[np.arange(n), best])
+        return actions

@@ -135,6 +135,43 @@ def safe_actions(
     return actions, verdict
 
 
+def idm_fallback_actions(
+    agent: str, sim: BatchedSim, rows: np.ndarray, params: SafetyParams | None = None
+) -> np.ndarray:
+    """Stay in the lane at the IDM's speed: the fallback action per row of ``rows``.
+
+    Agent1: action 0 ("stay", whose speed is the IDM's). Agent2: an in-lane action chosen
+    from the IDM's acceleration towards the leaders in the ego's lane(s), as the safety layer
+    computes it (:func:`~truck_lanes.sim.shield.check_headway`): when the IDM brakes, the
+    mildest braking action at least as strong (the layer's own rule); otherwise the in-lane
+    action nearest its acceleration ("keep" below 1 m/s², "accel2" from there).
+
+    Args:
+        agent: ``"agent1"`` or ``"agent2"``.
+        sim: the simulator whose rows are to act.
+        rows: the rows of ``sim``.
+        params: the thresholds that decide which leaders are sensed; default SafetyParams.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    if agent == "agent1":
+        return np.zeros(len(rows), dtype=np.int64)
+    table = action_table(agent)
+    q = (params or SafetyParams()).pack(sim)
+    idm_acc = np.zeros(len(rows))
+    stay = np.zeros(len(rows), dtype=np.int64)
+    check_headway(
+        sim.veh, sim.ego, rows, table.lateral[stay], table.accel[stay], sim.p, q,
+        np.zeros(len(rows), dtype=np.int64), idm_acc,
+    )  # fmt: skip
+    in_lane = np.flatnonzero((table.lateral == 0) & (table.accel >= 0.0))
+    nearest = in_lane[np.abs(table.accel[in_lane][None, :] - idm_acc[:, None]).argmin(axis=1)]
+    braking = idm_acc < 0.0
+    out = nearest.astype(np.int64)
+    if braking.any():
+        out[braking] = _braking_action(table, idm_acc[braking])
+    return out
+
+
 def _braking_action(table: ActionTable, wanted: np.ndarray) -> np.ndarray:
     """Per wanted acceleration, the in-lane action that brakes at least that hard."""
     in_lane = np.flatnonzero((table.lateral == 0) & (table.accel < 0.0))
