@@ -142,13 +142,16 @@ class EnsemblePolicy(PaperDQNPolicy):
 
 
 def check_ensemble(n_members: int, prior_scale: float) -> None:
-    """Refuse a K below 2 or a negative β, naming the field.
+    """Refuse a K below 1 or a negative β, naming the field.
+
+    (One member has no spread to measure; the run config asks for at least 2. K = 1 is
+    allowed here for benchmarks against DoubleDQN.)
 
     Raises:
         ValueError: for a bad value.
     """
-    if isinstance(n_members, bool) or not isinstance(n_members, int) or n_members < 2:
-        raise ValueError(f"algo.n_members={n_members!r} is out of range: allowed >= 2")
+    if isinstance(n_members, bool) or not isinstance(n_members, int) or n_members < 1:
+        raise ValueError(f"algo.n_members={n_members!r} is out of range: allowed >= 1")
     if not prior_scale >= 0.0:
         raise ValueError(f"algo.prior_scale={prior_scale!r} is out of range: allowed >= 0")
 
@@ -260,7 +263,7 @@ class EnsembleDQN(DoubleDQN):
     Args:
         policy: "MlpPolicy" (:class:`EnsemblePolicy`).
         env: the training env.
-        n_members: K, the members (≥ 2).
+        n_members: K, the members (≥ 1; a spread needs ≥ 2).
         prior_scale: β, the weight of each member's fixed prior network.
         exploration_initial_eps: ε_start (0: none).
         exploration_final_eps: ε_end (0: none).

@@ -458,7 +458,7 @@ class FusedUpdate:
         self.prior_scale = float(prior_scale)
         self.shapes = [tuple(s) for s in shapes]
         self.numel = [int(math.prod(s)) for s in self.shapes]
-        self._view_cache: dict[tuple[int, int], list[th.Tensor]] = {}
+        self._view_cache: dict[tuple[int, tuple[int, ...]], list[th.Tensor]] = {}
         self.gamma, self.alpha, self.eps = float(gamma), float(alpha), float(eps)
         self.max_grad_norm = max_grad_norm
         self.compile_requested = compile
@@ -504,7 +504,7 @@ class FusedUpdate:
         # trace takes the fresh views, so the cache is never used inside it).
         if th.compiler.is_compiling():
             return self._make_views(flat)
-        key = (flat.data_ptr(), flat.numel())
+        key = (flat.data_ptr(), tuple(flat.shape))
         cached = self._view_cache.get(key)
         if cached is None:
             # The views keep their storage alive, so no other tensor can reuse this address
