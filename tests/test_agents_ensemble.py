@@ -3,6 +3,7 @@ import functools
 import inspect
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 from stable_baselines3.dqn.policies import QNetwork
@@ -342,3 +343,74 @@ def test_every_train_field_is_an_argument_of_the_algorithm():
     # Every field reaches the model, the optimizer or the run, none is forgotten.
     fields = set(inspect.signature(TrainConfig).parameters)
     assert fields == set(kwargs) | set(TrainConfig.RUN_ONLY) | set(TrainConfig.OPTIMIZER)
+
+
+def test_evaluate_cli_writes_fallbacks_and_max_cv_per_episode(tmp_path):
+    from truck_lanes.evaluate import EvaluateConfig, run
+
+    m = trained("cnn")
+    path = tmp_path / "ensemble.zip"
+    m.save(path)
+    cfg = EvaluateConfig(
+        policy=str(path),
+        env="highway",
+        n_episodes=6,
+        out_dir=str(tmp_path),
+        progress=False,
+        uncertainty="cv",
+        threshold=1e-9,  # every decision falls back
+    )
+    result = run(cfg)
+    summary = next(tmp_path.glob("eval_*_cv1e-09_highway.csv"))
+    episodes = pd.read_csv(summary.with_name(summary.stem + "_episodes.csv"))
+    assert len(episodes) == 6 and (episodes["fallbacks"] > 0).all()
+    assert episodes["fallbacks"].sum() == result.episodes.steps
+    assert (episodes["max_cv"] > 0).all()
+    row = pd.read_csv(summary).iloc[0]
+    assert row["uncertainty"] == "cv" and row["episodes_with_fallback"] == 1.0
+    with pytest.raises(ValueError, match="needs an ensemble model"):
+        run(EvaluateConfig(policy="stay", uncertainty="cv", out_dir=str(tmp_path)))
+
+
+def test_a_rendered_episode_carries_cv_per_decision():
+    from truck_lanes.render import record_episode
+
+    policy = UncertaintyPolicy(trained("cnn"), "cv", threshold=0.05)
+    _, summary = record_episode("highway", policy, seed=3, max_steps=4)
+    assert len(summary.infos) == summary.steps == 4
+    for info in summary.infos:
+        assert info["cv"] >= 0 and isinstance(info["fallback"], bool)
+        assert "distance" in info  # the env's own info is kept
+
+
+LEARN_MARGIN_CF = 0.2
+LEARN_MARGIN_PI = 0.1
+
+
+@pytest.mark.slow
+def test_an_ensemble_learns_the_highway(tmp_path):
+    # Agent2-CNN, K = 10, on a compressed schedule (docs/ensemble.md, "A short learning
+    # check"): the mean-Q policy's collision-free share and p̃ rise well above the first
+    # evaluation's.
+    from truck_lanes.agents.config import EvalConfig
+    from truck_lanes.agents.training import train_run
+
+    cfg = RunConfig(
+        algo=AlgoConfig(name="ensemble"),
+        train=TrainConfig(
+            total_timesteps=60_000,
+            learning_starts=5_000,
+            target_update_interval=5_000,
+            buffer_size=100_000,
+            exploration_initial_eps=0.0,
+            exploration_final_eps=0.0,
+        ),
+        eval=EvalConfig(freq=20_000, n_episodes=1000, save_replay_buffer=False),
+        seed=0,
+    )
+    train_run(cfg, tmp_path)
+    rows = pd.read_csv(tmp_path / "evaluations.csv")
+    assert list(rows["timesteps"]) == [20_000, 40_000, 60_000]
+    first, last = rows.iloc[0], rows.iloc[-1]
+    assert last["collision_free"] >= first["collision_free"] + LEARN_MARGIN_CF
+    assert last["performance_index"] >= first["performance_index"] + LEARN_MARGIN_PI
