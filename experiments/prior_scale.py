@@ -93,8 +93,10 @@ def main() -> None:
         ("std of Q over states", f"{float(q.std(dim=0).mean()):.2f}"),
         ("std of Q over the 6 actions, mean over states", f"{q_std_actions:.3f}"),
         ("std over members of p_k(s, a), torch default init", f"{spread['torch default']:.4f}"),
-        ("std over members of p_k(s, a), Glorot weights, zero bias (author)",
-         f"{spread['Glorot, zero bias']:.4f}"),  # fmt: skip
+        (
+            "std over members of p_k(s, a), Glorot weights, zero bias (author)",
+            f"{spread['Glorot, zero bias']:.4f}",
+        ),
     ]
     ratio = spread["Glorot, zero bias"] / spread["torch default"]
     beta = AUTHOR_BETA * ratio
