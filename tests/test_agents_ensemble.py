@@ -9,7 +9,13 @@ import torch as th
 from stable_baselines3.dqn.policies import QNetwork
 
 from truck_lanes.agents import DoubleDQN, net_policy_kwargs
-from truck_lanes.agents.config import AlgoConfig, ReplayConfig, RunConfig, TrainConfig
+from truck_lanes.agents.config import (
+    AlgoConfig,
+    NetConfig,
+    ReplayConfig,
+    RunConfig,
+    TrainConfig,
+)
 from truck_lanes.agents.ensemble import EnsembleDQN, MaskedReplayBuffer
 from truck_lanes.agents.manual import FusedUpdate, HandWrittenEngine
 from truck_lanes.agents.policy import UncertaintyPolicy, cv_rule, load_policy
@@ -414,3 +420,38 @@ def test_an_ensemble_learns_the_highway(tmp_path):
     first, last = rows.iloc[0], rows.iloc[-1]
     assert last["collision_free"] >= first["collision_free"] + LEARN_MARGIN_CF
     assert last["performance_index"] >= first["performance_index"] + LEARN_MARGIN_PI
+
+
+def test_an_ensemble_run_resumes_with_its_members_masks_and_priors(tmp_path):
+    from truck_lanes.agents.config import EvalConfig
+    from truck_lanes.agents.training import train_run
+
+    def cfg(total: int, resume: bool) -> RunConfig:
+        return RunConfig(
+            algo=AlgoConfig(name="ensemble", n_members=3, prior_scale=5.0),
+            net=NetConfig(name="cnn"),
+            train=TrainConfig(
+                total_timesteps=total,
+                learning_starts=200,
+                buffer_size=2000,
+                compile_update=False,
+                exploration_initial_eps=0.0,
+                exploration_final_eps=0.0,
+            ),
+            eval=EvalConfig(freq=300, n_episodes=5),
+            resume=resume,
+        )
+
+    train_run(cfg(300, False), tmp_path)
+    first = EnsembleDQN.load(tmp_path / "model_300.zip")
+    first.load_replay_buffer(tmp_path / "replay_buffer.pkl")
+    masks = first.replay_buffer.masks.copy()
+    train_run(cfg(600, True), tmp_path)
+    final = EnsembleDQN.load(tmp_path / "final_model.zip")
+    assert final.num_timesteps == 600 and final.n_members == 3
+    for a, b in zip(first.policy.prior.parameters(), final.policy.prior.parameters(), strict=True):
+        assert th.equal(a, b)
+    final.load_replay_buffer(tmp_path / "replay_buffer.pkl")
+    n = first.replay_buffer.size()
+    np.testing.assert_array_equal(final.replay_buffer.masks[:n], masks[:n])
+    assert pd.read_csv(tmp_path / "evaluations.csv")["timesteps"].tolist() == [300, 600]
