@@ -389,15 +389,16 @@ def test_a_rendered_episode_carries_cv_per_decision():
         assert "distance" in info  # the env's own info is kept
 
 
-LEARN_MARGIN_CF = 0.2
-LEARN_MARGIN_PI = 0.1
+LEARN_MARGIN_CF = 0.3
+LEARN_MARGIN_PI = 0.2
 
 
 @pytest.mark.slow
 def test_an_ensemble_learns_the_highway(tmp_path):
     # Agent2-CNN, K = 10, on a compressed schedule (docs/ensemble.md, "A short learning
     # check"): the mean-Q policy's collision-free share and p̃ rise well above the first
-    # evaluation's.
+    # evaluation's (the committed run: 0.226 → 0.900 and 0.517 → 0.971; about 30 min on a
+    # loaded 2-core machine).
     from truck_lanes.agents.config import EvalConfig
     from truck_lanes.agents.training import train_run
 
