@@ -318,7 +318,7 @@ def test_cv_policy_uses_the_idm_fallback_and_counts_it():
     assert (mean.max_cv > 0).all()
 
 
-def test_bad_ensemble_settings_are_refused_with_the_field_named():
+def test_bad_ensemble_settings_are_refused_with_the_field_named(tmp_path):
     with pytest.raises(ValueError, match=r"algo\.n_members=1"):
         AlgoConfig(name="ensemble", n_members=1)
     with pytest.raises(ValueError, match=r"algo\.prior_scale=-1"):
@@ -329,6 +329,12 @@ def test_bad_ensemble_settings_are_refused_with_the_field_named():
         RunConfig(algo=AlgoConfig(name="ensemble"), replay=ReplayConfig(name="per"))
     with pytest.raises(ValueError, match="uncertainty='median' is not allowed"):
         UncertaintyPolicy(trained("cnn"), "median")
+    with pytest.raises(ValueError, match=r"threshold=0\.0 is out of range"):
+        UncertaintyPolicy(trained("cnn"), "cv", threshold=0.0)
+    with pytest.raises(ValueError, match="needs an ensemble model"):
+        d = DoubleDQN(env=StubTruckEnv("agent2"), buffer_size=100)
+        d.save(tmp_path / "d.zip")
+        load_policy(tmp_path / "d.zip", uncertainty="cv")
 
 
 def test_make_model_builds_the_ensemble_from_the_config():
