@@ -359,11 +359,7 @@ class DoubleDQN(DQN):
     @th.no_grad()
     def greedy_actions(self, obs: np.ndarray | th.Tensor) -> np.ndarray:
         """Greedy actions of the online net for a (B, obs_dim) batch."""
-        x = th.as_tensor(obs, dtype=th.float32, device=self.device)
-        if x.dim() == 1:
-            x = x.unsqueeze(0)
-        q = self._engine.q_values(x) if self._engine is not None else self._online(x)
-        return q.argmax(dim=1).cpu().numpy()
+        return self.q_values(obs).argmax(dim=1).cpu().numpy()
 
     def _sample_action(
         self,
