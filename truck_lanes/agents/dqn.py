@@ -485,7 +485,8 @@ class DoubleDQN(DQN):
                     self.replay_buffer.update_priorities(indices, td_abs)  # type: ignore[union-attr]
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/loss", loss.mean().item())
+        # An ensemble's loss is one per member: their mean.
+        self.logger.record("train/loss", (loss if loss.dim() == 0 else loss.mean()).item())
 
     def _excluded_save_params(self) -> list[str]:
         return [

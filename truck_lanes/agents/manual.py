@@ -668,6 +668,10 @@ class FusedUpdate:
         return self._update(*args)
 
 
+_NO_LOSS = th.zeros(())
+"""What :meth:`HandWrittenEngine.update` returns for zero steps."""
+
+
 class HandWrittenEngine:
     """The hand-written update, bound to one model's networks and optimizer.
 
@@ -837,7 +841,7 @@ class HandWrittenEngine:
                 if isinstance(last_obs, np.ndarray) and last_obs.shape == (1, obs_dim)
                 else th.zeros((1, obs_dim), device=model.device)
             )
-        loss = td_abs = th.zeros(())
+        loss = td_abs = _NO_LOSS
         action = None
         for _ in range(gradient_steps):
             storage, idx, weights, indices = model.engine_batch(batch_size)
