@@ -8,9 +8,14 @@ fixed, short list of tensor ops (:class:`ManualQNet` binds them to one network).
 
 :class:`FusedUpdate` is the whole update written with them (batch gather, both forwards,
 :func:`double_q_target`, the gradient of :func:`huber_loss`, backward, RMSprop) as one pure
-function, which runs as it is or through ``torch.compile`` as a few C++ kernels. It is the
-second of DoubleDQN's two update engines; the first, the reference, is SB3's autograd with
-``torch.optim.RMSprop``, and tests compare the two.
+function, which runs as it is or through ``torch.compile`` as a few C++ kernels.
+:class:`HandWrittenEngine` binds it to a model (flat parameters, RMSprop state, the cached
+greedy action): the second of DoubleDQN's two update engines; the first, the reference, is
+SB3's autograd with ``torch.optim.RMSprop``, and tests compare the two.
+
+Every function here also takes a leading member axis: K networks' parameters stacked as
+(K, *shape), K mini-batches, one batched call (the ensemble of
+:mod:`~truck_lanes.agents.ensemble`). Without that axis the same code is the single network's.
 
 Supported: a :class:`~stable_baselines3.dqn.policies.QNetwork` whose features extractor is a
 :class:`~truck_lanes.agents.networks.VehicleConvExtractor` or SB3's ``FlattenExtractor``, and
