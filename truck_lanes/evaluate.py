@@ -8,6 +8,7 @@ Examples::
     python -m truck_lanes.evaluate policy=results/runs/highway/agent2-cnn/seed0/final_model.zip
     python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
     python -m truck_lanes.evaluate policy=model.zip variant=standstill
+    python -m truck_lanes.evaluate policy=ensemble.zip uncertainty=cv threshold=0.02
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
@@ -86,6 +87,11 @@ class EvaluateConfig:
     """Show a progress line on a terminal."""
     safety: bool = False
     """Run the policy under the safety layer (``safety=on``, docs/safety.md)."""
+    uncertainty: str | None = None
+    """An ensemble model's rule: ``mean`` (highest mean Q) or ``cv`` (the c_v rule with its
+    fallback, docs/ensemble.md); default: the mean Q."""
+    threshold: float = 0.02
+    """The ``cv`` rule's largest coefficient of variation of an action [-]."""
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
@@ -111,6 +117,10 @@ def output_paths(cfg: EvaluateConfig | DictConfig, scenario: str) -> tuple[Path,
         # Up to three folders of the run (env, agent-net, seed), never the root's "/".
         run = [p for p in model.parent.parts[-3:] if p != model.anchor]
         name = "_".join([*run, model.stem])
+        if cfg.uncertainty:
+            name += f"_{cfg.uncertainty}" + (
+                f"{cfg.threshold:g}" if cfg.uncertainty == "cv" else ""
+            )
     else:
         name = cfg.policy if cfg.policy != "random" else f"random-{cfg.agent or 'agent2'}"
     # A file name, whatever the folders were called: no separator, nothing a shell quotes.
@@ -153,12 +163,15 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     check_variant(scenario, cfg.variant)
     params = make_sim_params(scenario, sim, cfg.variant)
-    policy = build_policy(cfg.policy, scenario, cfg.agent)
+    policy = build_policy(
+        cfg.policy, scenario, cfg.agent, uncertainty=cfg.uncertainty, threshold=cfg.threshold
+    )
     if cfg.safety and scenario == "crossing":
         raise UserError(
             "safety=on is not available for env=crossing: the safety layer's checks are the "
             "highway's and the overtaking case's (docs/safety.md)"
         )
+    rule_policy = policy
     if cfg.out is None:
         out = Path(cfg.out_dir)
         try:
@@ -193,9 +206,21 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         "sim": repr(sim) if sim else "",
         "variant": cfg.variant,
         "safety": cfg.safety,
+        "uncertainty": cfg.uncertainty or "",
+        "threshold": cfg.threshold if cfg.uncertainty == "cv" else "",
         "reference_collision_free": result.reference_collision_free,
         **result.as_row(),
     }
+    per_episode: dict[str, Any] = {}
+    fallbacks = getattr(rule_policy, "fallbacks", None)
+    if fallbacks is not None and len(fallbacks) == cfg.n_episodes:
+        per_episode = {"fallbacks": fallbacks, "max_cv": rule_policy.max_cv}  # type: ignore[attr-defined]
+        row["fallbacks_per_episode"] = float(np.mean(fallbacks))
+        row["episodes_with_fallback"] = float(np.mean(fallbacks > 0))
+        print(
+            f"  fallbacks / ep. {row['fallbacks_per_episode']:.3f} "
+            f"(in {100 * row['episodes_with_fallback']:.1f} % of the episodes)"
+        )
     pd.DataFrame([row]).to_csv(summary_path, index=False)
     ep = result.episodes
     columns = {
@@ -206,6 +231,7 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         "collision": ep.collided,
         "off_road": ep.off_road,
         "near_collisions": ep.near_collisions,
+        **per_episode,
     }
     if ep.forced_braking is not None:
         columns["forced_braking"] = ep.forced_braking

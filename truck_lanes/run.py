@@ -1,8 +1,9 @@
 """Train one of the paper's agents: ``python -m truck_lanes.run agent=agent1 net=fcnn seed=3``.
 
 A bare ``python -m truck_lanes.run`` trains Agent2-CNN on the highway with the paper's
-hyperparameters (docs/training.md). The config groups are the folders of ``conf/`` (``agent``,
-``net``, ``env``, ``replay``, ``experiment``, ...); ``--help`` lists them with their options.
+hyperparameters (docs/training.md). The config groups are the folders of ``conf/``
+(``agent``, ``net``, ``env``, ``replay``, ``algo``, ``experiment``, ...); ``--help`` lists them
+with their options.
 The schema is :class:`truck_lanes.agents.config.RunConfig`, registered here in Hydra's
 ConfigStore, so a typo or a wrongly typed override fails at start and names the key.
 
@@ -153,6 +154,7 @@ GROUP_HELP = {
     "net": "the Q-network",
     "env": "the scenario",
     "replay": "the replay memory: uniform, the paper's, or prioritized; docs/training.md",
+    "algo": "the algorithm: Double DQN, or an ensemble of them; docs/ensemble.md",
     "experiment": "a preset: the paper's sweeps, or smoke, a tiny run",
     "hydra/launcher": "how a -m sweep runs its jobs; docs/sweeps.md",
 }

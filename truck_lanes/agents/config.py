@@ -14,7 +14,7 @@ The defaults are the paper's (Table II of Hoel et al. 2018, docs/training.md).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from truck_lanes import ENV_IDS
@@ -23,6 +23,7 @@ from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
 NETS = ("fcnn", "cnn")
 REPLAYS = ("uniform", "per")
+ALGOS = ("dqn", "ensemble")
 
 
 def _positive(name: str, value: float, *, zero_ok: bool = False) -> None:
@@ -156,6 +157,21 @@ class TrainConfig:
     matmuls in bfloat16 on AMX, with float32 weights, optimizer state and loss; float32
     with a warning on a CPU without AMX). See docs/training.md, "Speed"."""
 
+    RUN_ONLY = ("total_timesteps",)
+    """Fields of the run, not of the algorithm."""
+    OPTIMIZER = ("rmsprop_alpha", "rmsprop_eps")
+    """Fields of the optimizer (they reach it through the policy's ``optimizer_kwargs``)."""
+
+    def algorithm_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :class:`~truck_lanes.agents.dqn.DoubleDQN` set here.
+
+        Every field but :attr:`RUN_ONLY` and :attr:`OPTIMIZER`, by its own name: the one
+        place where the dataclass meets the algorithm's signature (a test checks each name
+        is one of DoubleDQN's arguments).
+        """
+        skip = (*self.RUN_ONLY, *self.OPTIMIZER)
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+
     def __post_init__(self) -> None:
         check_choice("train.precision", self.precision, ("fp32", "bf16"))
         for name in (
@@ -214,6 +230,28 @@ class ReplayConfig:
 
 
 @dataclass
+class AlgoConfig:
+    """Which algorithm: the paper's Double DQN, or an ensemble of them (docs/ensemble.md).
+
+    ``algo=ensemble`` also sets ε to 0 (``train.exploration_*_eps``: the acting member's
+    greedy action is the exploration, as in Hoel et al. 2020).
+    """
+
+    name: str = "dqn"
+    """"dqn" (Double DQN, the paper) or "ensemble" (K randomized-prior Double DQNs)."""
+    n_members: int = 10
+    """K, the ensemble's members (>= 2; Hoel et al. 2020: 10). Unused by dqn."""
+    prior_scale: float = 90.0
+    """β in Q_k = f_k + β·p_k, the weight of each member's fixed random prior network
+    (>= 0; docs/ensemble.md, "The prior scale β"). Unused by dqn."""
+
+    def __post_init__(self) -> None:
+        check_choice("algo.name", self.name, ALGOS)
+        check_range(self.n_members >= 2, "algo.n_members", ">= 2", self.n_members)
+        check_range(self.prior_scale >= 0.0, "algo.prior_scale", ">= 0", self.prior_scale)
+
+
+@dataclass
 class EvalConfig:
     """Periodic greedy evaluation (docs/environments.md, "Policies and evaluation")."""
 
@@ -245,6 +283,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
     safety: bool = False
@@ -281,6 +320,11 @@ class RunConfig:
                     "safety=on is not available for env=crossing: the safety layer's checks are "
                     "the highway's and the overtaking case's (docs/safety.md)"
                 )
+        if self.algo.name == "ensemble" and self.replay.name != "uniform":
+            raise ParamError(
+                f"replay={self.replay.name!r} with algo=ensemble: the ensemble's members sample "
+                "uniformly from their masks; choose replay=uniform"
+            )
 
 
 # --------------------------------------------------------------------------- differences
