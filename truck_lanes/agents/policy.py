@@ -54,12 +54,19 @@ class SB3Policy:
         Returns:
             (B,) int64 actions.
         """
+        return self.q_values(obs).argmax(axis=1).astype(np.int64)
+
+    @th.no_grad()
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """The online network's Q-values, ``(B, n_actions)``, for (B, 27) observations.
+
+        The safety layer's shield reads them to execute the highest-Q safe action.
+        """
         x = th.as_tensor(np.asarray(obs, dtype=np.float32), device=self._device)
         if x.dim() == 1:
             x = x.unsqueeze(0)
         q_net = self.model.q_net
-        q = q_net.q_net(q_net.features_extractor(x))
-        return q.argmax(dim=1).cpu().numpy().astype(np.int64)
+        return q_net.q_net(q_net.features_extractor(x)).cpu().numpy()
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> SB3Policy:
