@@ -1,26 +1,28 @@
-"""Baselines and the safety layer on the 1,000 evaluation episodes (docs/baselines.md).
+"""Baselines and the safety layers on the 1,000 evaluation episodes (docs/baselines.md).
 
 Run (from the repository root)::
 
     python experiments/baselines.py [--episodes 1000] [--out results/baselines]
-        [--models-only | --new-models | --render]
+        [--seed-base N] [--modes off,rules,on] [--versions 0.1,0.2] [--keep CSV] [--render]
 
 Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
-Agent2-like), the lookahead planner (an oracle), and every shipped final model, each with the
-safety layer off and on. Shipped models are the archived 0.1 runs
-(``results/archive/v0.1/runs/*/*/*/final_model.zip``) and any 0.2 runs in ``results/runs/``;
-each is evaluated with the ``env.sim`` options of its own ``.hydra/config.yaml``, and the layer
-then senses what that model observes. Writes ``<out>.csv`` and ``<out>.md``.
+Agent2-like), the lookahead planner (an oracle), and every shipped final model, each under
+every ``safety`` mode of ``--modes``: ``off`` (no layer), ``rules`` (the rule layer) and
+``on`` (the lookahead shield; docs/safety.md). Shipped models are the archived 0.1 runs
+(``results/archive/v0.1/runs/*/*/*/final_model.zip``) and the 0.2 runs in ``results/runs/``
+whose model is committed; each is evaluated with the ``env.sim`` options of its own
+``.hydra/config.yaml``, and the layers then sense what that model observes. Episode ``i``
+has seed ``--seed-base + i`` (default the harness's fixed evaluation seeds). Writes
+``<out>.csv`` and ``<out>.md``.
 
-``--models-only`` evaluates the shipped models again and keeps the other drivers' rows of the
-existing ``<out>.csv`` (they do not depend on the models): after new training runs, this
-refreshes the table in minutes instead of rerunning the planner. ``--new-models`` also keeps
-the rows of the models that ``<out>.csv`` already has and evaluates only the shipped models
-it lacks (a model's rows depend on nothing but its own files and the episodes). ``--render``
-evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
+``--keep CSV`` takes every row of ``CSV`` made on the same episodes (same ``--episodes`` and
+seed base) for the same policy and mode instead of evaluating it again: a row depends on
+nothing but the policy, the layer and the episodes. Rows of a CSV written before the modes
+existed read as ``safety`` False = ``off`` and True = ``rules`` (its ``+safety`` rows).
+``--render`` evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
 
 Besides the tables, ``<out>.md`` gives per envs version and per variant (``agent2-cnn``, the
-seeds pooled) the failed episodes and the mean p̃ without and with the safety layer.
+seeds pooled) the failed episodes and the mean p̃ under each mode.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import yaml
 from truck_lanes.agents import load_policy
 from truck_lanes.envs import (
     INTERVENTIONS,
+    SHIELD_INTERVENTIONS,
     LookaheadPlanner,
     PlannerParams,
     Policy,
@@ -45,10 +48,13 @@ from truck_lanes.envs import (
     evaluate,
     make_policy,
 )
+from truck_lanes.envs.evaluation import EVAL_SEED_BASE
 
 MODEL_ROOTS = (Path("results/archive/v0.1/runs"), Path("results/runs"))
 PLANNER_HORIZON = {"highway": 8.0, "overtake": 15.0}
 """[s]: 8 s covers a lane change and its pay-off; a pass of a slow car takes about 13 s."""
+MODES = ("off", "rules", "on")
+KIND_COLUMNS = (*INTERVENTIONS, *SHIELD_INTERVENTIONS)
 
 
 def scripted(scenario: str) -> list[tuple[Policy, str]]:
@@ -67,10 +73,12 @@ def scripted(scenario: str) -> list[tuple[Policy, str]]:
     return out
 
 
-def models() -> list[tuple[Path, str, dict[str, Any]]]:
-    """Every shipped final model, its name in the table, and its run's config."""
+def models(versions: tuple[str, ...] = ("0.1", "0.2")) -> list[tuple[Path, str, dict[str, Any]]]:
+    """Every shipped final model of ``versions``, its name in the table, and its run's config."""
     found = []
     for root, version in zip(MODEL_ROOTS, ("0.1", "0.2"), strict=True):
+        if version not in versions:
+            continue
         for path in sorted(root.glob("*/*/*/final_model.zip")):
             cfg = yaml.safe_load((path.parent / ".hydra" / "config.yaml").read_text())
             name = f"{version} {path.parent.parent.name}/{path.parent.name}"
@@ -78,10 +86,17 @@ def models() -> list[tuple[Path, str, dict[str, Any]]]:
     return found
 
 
-def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any) -> dict:
+def layered(policy: Policy, mode: str) -> Policy:
+    """``policy`` under the layer of ``mode`` (``off``: as it is)."""
+    return policy if mode == "off" else SafetyLayer(policy, mode=mode)
+
+
+def row(
+    policy: Policy, scenario: str, n: int, sim: Any, kind: str, seed_base: int, **extra: Any
+) -> dict:
     """One table row: the harness's figures plus the interventions by kind."""
     t0 = time.perf_counter()
-    r = evaluate(policy, scenario, n, sim=sim)
+    r = evaluate(policy, scenario, n, sim=sim, seed_base=seed_base)
     wall = time.perf_counter() - t0
     ep = r.episodes
     out = {
@@ -90,6 +105,7 @@ def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any
         "kind": kind,
         **extra,
         "episodes": n,
+        "seed_base": seed_base,
         "collision_free_%": 100 * r.collision_free,
         "collisions": int(ep.collided.sum()),
         "off_road": int(ep.off_road.sum()),
@@ -99,10 +115,15 @@ def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any
         "lane_change_share_%": 100
         * sum(v for k, v in r.action_shares.items() if k in ("left", "right")),
     }
-    for k in INTERVENTIONS:
+    for k in KIND_COLUMNS:
         out[f"interventions/{k}"] = r.interventions.get(k, np.nan)
-    if isinstance(policy, LookaheadPlanner):
-        out["ms_per_decision"] = 1000 * wall / max(policy.decisions, 1)
+    inner = policy.policy if isinstance(policy, SafetyLayer) else policy
+    if isinstance(inner, LookaheadPlanner):
+        out["ms_per_decision"] = 1000 * wall / max(ep.steps, 1)
+    if isinstance(policy, SafetyLayer) and policy.mode == "on":
+        out["shield_ms_per_decision"] = 1000 * wall / max(ep.steps, 1)
+    failed_seeds = ep.seeds[ep.collided | ep.off_road]
+    out["failed_seeds"] = " ".join(str(int(s)) for s in failed_seeds)
     out["wall_s"] = wall
     print(
         f"{scenario:8s} {r.policy:45s} p̂ {100 * r.collision_free:6.2f} %  p̃ "
@@ -112,85 +133,91 @@ def row(policy: Policy, scenario: str, n: int, sim: Any, kind: str, **extra: Any
     return out
 
 
-def kept_driver_rows(csv: Path, episodes: int) -> dict[str, list[dict]]:
-    """The rows of ``csv`` that are not trained models, per scenario (for ``--models-only``).
+def normalised(old: pd.DataFrame) -> pd.DataFrame:
+    """Rows of any baselines CSV with ``safety`` as a mode and ``seed_base`` filled in.
+
+    A CSV written before the modes existed has ``safety`` True/False: True was the rule
+    layer, whose rows were named ``<policy>+safety``.
+    """
+    df = old.copy()
+    if "seed_base" not in df:
+        df["seed_base"] = EVAL_SEED_BASE
+    df["seed_base"] = df["seed_base"].fillna(EVAL_SEED_BASE).astype(np.int64)
+    legacy = {True: "rules", False: "off", "True": "rules", "False": "off"}
+    df["safety"] = [legacy.get(v, v) for v in df["safety"]]
+    df["policy"] = [
+        p.removesuffix("+safety") + "+rules" if str(p).endswith("+safety") else p
+        for p in df["policy"].astype(str)
+    ]
+    return df
+
+
+def kept_rows(csv: Path | None, episodes: int, seed_base: int) -> dict[tuple[str, str, str], dict]:
+    """Rows of ``csv`` made on the same episodes, by (scenario, policy, mode).
 
     Raises:
-        SystemExit: If ``csv`` is missing, lacks a scenario's driver rows, or was made with
-            another number of episodes.
+        SystemExit: ``csv`` is given but missing.
     """
+    if csv is None:
+        return {}
     if not csv.is_file():
-        raise SystemExit(f"--models-only: {csv} does not exist; run without it first")
-    old = pd.read_csv(csv)
-    if "episodes" in old and set(old["episodes"].dropna()) != {episodes}:
-        raise SystemExit(
-            f"--models-only: {csv} was made with --episodes {sorted(set(old['episodes']))}, "
-            f"not {episodes}; run without --models-only"
-        )
-    drivers = old[old["kind"] != "trained model"]
-    out: dict[str, list[dict]] = {}
-    for scenario in ("highway", "overtake"):
-        part = drivers[drivers["scenario"] == scenario]
-        if part.empty:
-            raise SystemExit(f"--models-only: {csv} has no {scenario} driver rows")
-        out[scenario] = [present(r) for r in part.to_dict("records")]
-    return out
+        raise SystemExit(f"--keep: {csv} does not exist")
+    df = normalised(pd.read_csv(csv))
+    same = df[(df["episodes"] == episodes) & (df["seed_base"] == seed_base)]
+    return {
+        (str(r["scenario"]), str(r["policy"]), str(r["safety"])): present(r)
+        for r in same.to_dict("records")
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("results/baselines"))
-    mode = ap.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--models-only",
-        action="store_true",
-        help="evaluate the shipped models; keep the other drivers' rows of <out>.csv",
-    )
-    mode.add_argument(
-        "--new-models",
-        action="store_true",
-        help="as --models-only, but keep the rows of models <out>.csv already has",
-    )
-    mode.add_argument(
+    ap.add_argument("--seed-base", type=int, default=EVAL_SEED_BASE)
+    ap.add_argument("--modes", default=",".join(MODES), help="comma-separated: off,rules,on")
+    ap.add_argument("--versions", default="0.1,0.2", help="envs versions of the models")
+    ap.add_argument("--keep", type=Path, default=None, help="reuse the matching rows of CSV")
+    ap.add_argument("--no-planner", action="store_true", help="leave the planner rows out")
+    ap.add_argument(
         "--render", action="store_true", help="evaluate nothing; rewrite <out>.md from <out>.csv"
     )
     args = ap.parse_args()
+    modes = tuple(args.modes.split(","))
+    if bad := [m for m in modes if m not in MODES]:
+        raise SystemExit(f"--modes: {bad} not allowed: choose from {', '.join(MODES)}")
     csv = args.out.with_suffix(".csv")
     if args.render:
         if not csv.is_file():
             raise SystemExit(f"--render: {csv} does not exist; run without it first")
-        args.out.with_suffix(".md").write_text(markdown(pd.read_csv(csv), args))
+        args.out.with_suffix(".md").write_text(markdown(normalised(pd.read_csv(csv)), args))
         print(f"wrote {args.out.with_suffix('.md')} from {csv}")
         return
     t0 = time.perf_counter()
-    reuse = args.models_only or args.new_models
-    kept = kept_driver_rows(csv, args.episodes) if reuse else {}
-    evaluated = kept_model_rows(csv) if args.new_models else {}
-    rows = []
-    shipped = models()
+    kept = kept_rows(args.keep, args.episodes, args.seed_base)
+    rows: list[dict] = []
+
+    def add(policy: Policy, scenario: str, sim: Any, kind: str) -> None:
+        for mode in modes:
+            pol = layered(policy, mode)
+            key = (scenario, pol.name, mode)
+            if key in kept:
+                rows.append({**kept[key], "kept": True})
+                continue
+            rows.append(row(pol, scenario, args.episodes, sim, kind, args.seed_base, safety=mode))
+
+    shipped = models(tuple(args.versions.split(",")))
     for scenario in ("highway", "overtake"):
-        if reuse:
-            rows.extend(kept[scenario])
-        else:
-            for policy, kind in scripted(scenario):
-                for safety in (False, True):
-                    if safety and isinstance(policy, LookaheadPlanner):
-                        continue  # the oracle needs no layer; it is collision-free by search
-                    pol: Policy = SafetyLayer(policy) if safety else policy
-                    rows.append(row(pol, scenario, args.episodes, None, kind, safety=safety))
+        for policy, kind in scripted(scenario):
+            if args.no_planner and isinstance(policy, LookaheadPlanner):
+                continue
+            add(policy, scenario, None, kind)
         for path, name, cfg in shipped:
             if cfg["env"]["name"] != scenario:
                 continue
-            if name in evaluated.get(scenario, {}):
-                rows.extend(evaluated[scenario][name])
-                continue
-            sim = cfg["env"].get("sim") or None
             model = load_policy(path)
             model.name = name
-            for safety in (False, True):
-                pol = SafetyLayer(model) if safety else model
-                rows.append(row(pol, scenario, args.episodes, sim, "trained model", safety=safety))
+            add(model, scenario, cfg["env"].get("sim") or None, "trained model")
     wall = time.perf_counter() - t0
     df = pd.DataFrame(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -200,20 +227,41 @@ def main() -> None:
 
 
 def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
-    """The tables of results/baselines.md.
+    """The tables of ``<out>.md``.
 
     The times are the rows' own evaluation times (``wall_s``), so that ``--render`` and a run
-    that reuses rows state the same figures.
+    that keeps rows state the same figures.
     """
-    cmd = f"python experiments/baselines.py --episodes {args.episodes} --out {args.out}"
-    is_model = df["kind"] == "trained model"
-    drivers_s = float(df.loc[~is_model, "wall_s"].sum())
-    models_s = float(df.loc[is_model, "wall_s"].sum())
-    made = (
-        f"Made by `{cmd}`: {drivers_s:.0f} s of evaluation for the drivers' rows, "
-        f"{models_s:.0f} s for the models' (`--models-only` and `--new-models` refresh only "
-        "the models' rows)"
+    seed_base = int(df["seed_base"].iloc[0]) if "seed_base" in df else EVAL_SEED_BASE
+    cmd = (
+        f"python experiments/baselines.py --episodes {args.episodes} --out {args.out}"
+        + (f" --seed-base {seed_base}" if seed_base != EVAL_SEED_BASE else "")
+        + (
+            f" --modes {args.modes}"
+            if getattr(args, "modes", ",".join(MODES)) != ",".join(MODES)
+            else ""
+        )
+        + (
+            f" --versions {args.versions}"
+            if getattr(args, "versions", "0.1,0.2") != "0.1,0.2"
+            else ""
+        )
+        + (f" --keep {args.keep}" if getattr(args, "keep", None) else "")
     )
+    is_model = df["kind"] == "trained model"
+    kept_note = ""
+    if "kept" in df and df["kept"].fillna(False).astype(bool).any():
+        n_kept = int(df["kept"].fillna(False).astype(bool).sum())
+        kept_note = (
+            f" {n_kept} rows (`kept`) come from the `--keep` CSV, made on the same episodes by "
+            "the same policies and layer code"
+        )
+    made = (
+        f"Made by `{cmd}`: {float(df.loc[~is_model, 'wall_s'].sum()):.0f} s of evaluation for "
+        f"the drivers' rows, {float(df.loc[is_model, 'wall_s'].sum()):.0f} s for the models'."
+        + kept_note
+    )
+    kinds = [k for k in KIND_COLUMNS if f"interventions/{k}" in df]
     cols = [
         "policy",
         "safety",
@@ -223,36 +271,51 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
         "performance_index",
         "mean_speed_m/s",
         "near_collisions_per_episode",
-        *[f"interventions/{k}" for k in INTERVENTIONS],
+        *[f"interventions/{k}" for k in kinds],
     ]
     md = [
-        "# Baselines and the safety layer\n",
-        f"{made}. {args.episodes} evaluation episodes per row, the "
-        "same seeds for every row. p̃ is p̃_o in the overtaking case. Interventions are per "
-        "episode, by kind (docs/safety.md). The planner is an oracle (docs/baselines.md).\n",
+        "# Baselines and the safety layers\n",
+        f"{made} {args.episodes} evaluation episodes per row, seeds {seed_base} + i, the "
+        "same for every row. p̃ is p̃_o in the overtaking case. `safety`: off (no layer), "
+        "rules (the rule layer), on (the lookahead shield). Interventions are per episode, by "
+        "kind (docs/safety.md). The planner is an oracle (docs/baselines.md).\n",
     ]
     for scenario, part in df.groupby("scenario", sort=False):
         md.append(f"\n## {scenario}\n")
-        md.append(part[cols].to_markdown(index=False, floatfmt=".3f"))
+        md.append(part[[c for c in cols if c in part]].to_markdown(index=False, floatfmt=".3f"))
         trained = part[part["kind"] == "trained model"]
         for version in ("0.1", "0.2"):
             mine = trained[trained["policy"].str.startswith(f"{version} ")]
             if mine.empty:
                 continue
-            off, on = mine[~mine["safety"].astype(bool)], mine[mine["safety"].astype(bool)]
+            by = {m: mine[mine["safety"] == m] for m in MODES if (mine["safety"] == m).any()}
+            n = len(next(iter(by.values())))
             md.append(
-                f"\nTrained models of envs {version} ({len(off)}): {failed(off)} failed episodes "
-                f"without the layer, {failed(on)} with it; mean p̃ "
-                f"{off['performance_index'].mean():.4f} without, "
-                f"{on['performance_index'].mean():.4f} with.\n"
+                f"\nTrained models of envs {version} ({n}): failed episodes "
+                + ", ".join(f"{failed(r)} ({m})" for m, r in by.items())
+                + "; mean p̃ "
+                + ", ".join(f"{r['performance_index'].mean():.4f} ({m})" for m, r in by.items())
+                + ".\n"
             )
-            md.extend(variant_lines(off, on))
-        planners = part[part["ms_per_decision"].notna()] if "ms_per_decision" in part else []
-        for _, p in getattr(planners, "iterrows", lambda: [])():
-            md.append(
-                f"\n{p['policy']}: {p['ms_per_decision']:.2f} ms per decision "
-                f"(wall time over decisions, one batch), {p['wall_s']:.0f} s in all.\n"
-            )
+            md.extend(variant_lines(by))
+        on = part[(part["safety"] == "on") & (part["collisions"] + part["off_road"] > 0)]
+        for _, r in on.iterrows():
+            md.append(f"\n{r['policy']}: failed episodes (seeds) {r.get('failed_seeds', '')}.\n")
+        if "ms_per_decision" in part:
+            for _, p in part[part["ms_per_decision"].notna()].iterrows():
+                md.append(
+                    f"\n{p['policy']}: {p['ms_per_decision']:.2f} ms per decision "
+                    f"(wall time over decisions, one batch), {p['wall_s']:.0f} s in all.\n"
+                )
+        if "shield_ms_per_decision" in part:
+            ms = part["shield_ms_per_decision"].dropna()
+            if len(ms):
+                md.append(
+                    f"\nWith the shield: {ms.median():.2f} ms per decision per episode, median "
+                    f"over the {len(ms)} shielded rows ({ms.min():.2f}–{ms.max():.2f}; wall time "
+                    "of the whole evaluation, policy included, over its decisions, one batch of "
+                    "all episodes, on a shared machine).\n"
+                )
     return "\n".join(md) + "\n"
 
 
@@ -266,36 +329,31 @@ def present(row: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in row.items() if not (isinstance(v, float) and np.isnan(v))}
 
 
-def variant_lines(off: pd.DataFrame, on: pd.DataFrame) -> list[str]:
-    """Per variant (the seeds pooled): failed episodes and mean p̃ without and with the layer."""
+def variant_lines(by_mode: dict[str, pd.DataFrame]) -> list[str]:
+    """Per variant (the seeds pooled): failed episodes and mean p̃ under each mode."""
 
     def variant(policy: pd.Series) -> pd.Series:
-        # "0.2 agent2-cnn/seed3+safety" -> "agent2-cnn"
+        # "0.2 agent2-cnn/seed3+shield" -> "agent2-cnn"
         return policy.str.split(" ", n=1).str[1].str.split("/").str[0]
 
+    names = sorted(set().union(*(set(variant(r["policy"])) for r in by_mode.values())))
     lines = []
-    for name, o in off.groupby(variant(off["policy"]), sort=True):
-        w = on[variant(on["policy"]) == name]
+    for name in names:
+        parts = {m: r[variant(r["policy"]) == name] for m, r in by_mode.items()}
+        n = max(len(r) for r in parts.values())
         lines.append(
-            f"- {name} ({len(o)} models): failed episodes {failed(o)} → {failed(w)}, "
-            f"collision-free {o['collision_free_%'].min():.1f}–{o['collision_free_%'].max():.1f} % "
-            f"→ {w['collision_free_%'].min():.1f}–{w['collision_free_%'].max():.1f} %, "
-            f"mean p̃ {o['performance_index'].mean():.3f} → {w['performance_index'].mean():.3f}"
+            f"- {name} ({n} models): failed episodes "
+            + " / ".join(f"{failed(r)}" for r in parts.values())
+            + ", collision-free "
+            + " / ".join(
+                f"{r['collision_free_%'].min():.1f}–{r['collision_free_%'].max():.1f} %"
+                for r in parts.values()
+            )
+            + ", mean p̃ "
+            + " / ".join(f"{r['performance_index'].mean():.3f}" for r in parts.values())
+            + f" ({' / '.join(parts)})"
         )
     return [*lines, ""] if lines else []
-
-
-def kept_model_rows(csv: Path) -> dict[str, dict[str, list[dict]]]:
-    """The trained models' rows of ``csv`` (for ``--new-models``): scenario → model → rows.
-
-    A model's name is that of its row without the layer; its ``+safety`` row goes with it.
-    """
-    old = pd.read_csv(csv)
-    out: dict[str, dict[str, list[dict]]] = {}
-    for r in old[old["kind"] == "trained model"].to_dict("records"):
-        name = str(r["policy"]).removesuffix("+safety")
-        out.setdefault(str(r["scenario"]), {}).setdefault(name, []).append(present(r))
-    return out
 
 
 if __name__ == "__main__":

@@ -102,10 +102,12 @@ def load_evaluations(
             if info.experiment in excluded:
                 continue
             # The key has no replay or safety: a PER or shielded run would pass for a grid seed.
-            if info.replay != "uniform" or info.record.get("safety"):
+            # ``safety`` is "off"/"rules"/"on", or False/True in runs made before the modes.
+            safety = info.record.get("safety")
+            if info.replay != "uniform" or safety not in (None, False, "off"):
                 warnings.warn(
                     f"skipping {run_dir}: not a grid run (replay {info.replay!r}, safety "
-                    f"{bool(info.record.get('safety'))}); PER runs are compared by "
+                    f"{safety!r}); PER runs are compared by "
                     "experiments.per_comparison",
                     stacklevel=2,
                 )

@@ -136,7 +136,7 @@ def test_run_describes_itself_in_run_json_and_in_the_model_zip(cli_run: Path) ->
     assert (record["env_id"], record["scenario"]) == ("TruckHighway-v0", "highway")
     assert record["env_kwargs"] == {"agent": "agent2", "sim": {"obs_distance": 300}, "reward": {}}
     assert (record["agent"], record["net"], record["seed"]) == ("agent2", "cnn", 0)
-    assert (record["replay"], record["safety"]) == ("uniform", False)
+    assert (record["replay"], record["safety"]) == ("uniform", "off")
     assert record["total_timesteps"] == record["done_timesteps"] == 600
     assert record["status"] == "finished" and record["last_checkpoint"] == "model_600.zip"
     assert record["truck_lanes_version"] and record["started"] and record["wall_time_s"] > 0

@@ -7,6 +7,7 @@ Examples::
     python -m truck_lanes.evaluate policy=random agent=agent2
     python -m truck_lanes.evaluate policy=results/runs/highway/agent2-cnn/seed0/final_model.zip
     python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
+    python -m truck_lanes.evaluate policy=model.zip env=overtake safety=rules
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
@@ -46,7 +47,7 @@ from truck_lanes.cli_common import (
     resolve_env,
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
-from truck_lanes.envs.safety import SafetyLayer
+from truck_lanes.envs.safety import MODES, SafetyLayer
 from truck_lanes.envs.truck_env import SCENARIOS
 
 
@@ -75,8 +76,9 @@ class EvaluateConfig:
     from the policy and env in ``out_dir``, never one that exists."""
     progress: bool = True
     """Show a progress line on a terminal."""
-    safety: bool = False
-    """Run the policy under the safety layer (``safety=on``, docs/safety.md)."""
+    safety: str = "off"
+    """The safety layer under the policy (docs/safety.md): ``off``, ``on`` (the lookahead
+    shield) or ``rules`` (the rule layer)."""
     # No run folder, .hydra/ or log files for this command: it writes only its CSV files.
     defaults: list[Any] = field(default_factory=quiet_defaults)
     hydra: Any = field(default_factory=quiet_hydra)
@@ -142,6 +144,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
         raise ValueError(f"env={cfg.env!r} is not allowed: choose one of {', '.join(SCENARIOS)}")
     if cfg.n_episodes < 1:
         raise ValueError(f"n_episodes={cfg.n_episodes!r} is out of range: allowed >= 1")
+    if cfg.safety not in MODES:
+        raise ValueError(f"safety={cfg.safety!r} is not allowed: choose one of {', '.join(MODES)}")
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     policy = build_policy(cfg.policy, scenario, cfg.agent)
     if cfg.out is None:
@@ -155,8 +159,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
             ) from None
     summary_path, episodes_path = output_paths(cfg, scenario)
     check_writable_file(summary_path, "out")
-    if cfg.safety:
-        policy = SafetyLayer(policy)
+    if cfg.safety != "off":
+        policy = SafetyLayer(policy, mode=cfg.safety)
     announce_compile()
     result = evaluate(
         policy, scenario, cfg.n_episodes, sim=sim, seed_base=cfg.seed_base, progress=cfg.progress

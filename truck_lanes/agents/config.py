@@ -18,6 +18,8 @@ from truck_lanes.envs import AGENTS, SCENARIOS
 
 NETS = ("fcnn", "cnn")
 REPLAYS = ("uniform", "per")
+SAFETY_MODES = ("off", "rules", "on")
+"""``safety=`` of a run; the same as :data:`truck_lanes.envs.safety.MODES`."""
 
 
 def _allowed(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
@@ -227,8 +229,10 @@ class RunConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
-    safety: bool = False
-    """Train under the safety layer (``safety=on``: shielded learning, docs/safety.md)."""
+    safety: str = "off"
+    """Train under a safety layer (docs/safety.md): ``off``, ``on`` (the lookahead shield:
+    shielded learning) or ``rules`` (the rule layer). A stored ``false``/``true`` of a run
+    made before the modes existed reads as ``off``/``rules``."""
     resume: bool = False
     """Continue the run in the run directory from its last checkpoint and replay buffer."""
     experiment_name: str = "default"
@@ -251,3 +255,9 @@ class RunConfig:
         _positive("progress_interval_s", self.progress_interval_s)
         if self.seed < 0:
             raise ValueError(f"seed={self.seed} must be >= 0")
+        legacy = {"False": "off", "false": "off", "True": "rules", "true": "rules"}
+        self.safety = legacy.get(str(self.safety), str(self.safety))
+        if self.safety not in SAFETY_MODES:
+            raise ValueError(
+                f"safety={self.safety!r} is not allowed: choose one of {', '.join(SAFETY_MODES)}"
+            )

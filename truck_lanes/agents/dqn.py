@@ -380,6 +380,32 @@ class DoubleDQN(DQN):
         q = self._m_online.q_values(x) if self._m_online is not None else self._online(x)
         return q.argmax(dim=1).cpu().numpy()
 
+    @th.no_grad()
+    def q_values_of(self, obs: np.ndarray) -> np.ndarray:
+        """The online net's Q-values ``(n_actions,)`` for one observation (the shield's)."""
+        x = th.as_tensor(obs, dtype=th.float32, device=self.device).reshape(1, -1)
+        q = self._m_online.q_values(x) if self._m_online is not None else self._online(x)
+        return q[0].cpu().numpy()
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # Under a safety layer the replay stores the executed action, so that every stored
+        # transition is one the env made (docs/safety.md, "Shielded training").
+        executed = [info.get("safety", {}).get("action") for info in infos]
+        if any(a is not None for a in executed):
+            buffer_action = np.array(buffer_action, copy=True)
+            for i, a in enumerate(executed):
+                if a is not None:
+                    buffer_action[i] = a
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
     def _sample_action(
         self,
         learning_starts: int,

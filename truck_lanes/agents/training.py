@@ -78,7 +78,8 @@ def env_spec(cfg: RunConfig) -> EnvSpec:
 def make_env(cfg: RunConfig) -> gym.Env:
     """The training env, ``gymnasium.make(env.id, agent=, sim=env.sim, reward=env.reward)``.
 
-    With ``safety`` on, under :class:`~truck_lanes.envs.safety.SafetyWrapper`.
+    With ``safety`` ``on`` or ``rules``, under :class:`~truck_lanes.envs.safety.SafetyWrapper`
+    in that mode.
     """
     import truck_lanes  # noqa: F401  (registers the Truck* ids)
 
@@ -89,11 +90,27 @@ def make_env(cfg: RunConfig) -> gym.Env:
     if spec.reward:
         kwargs["reward"] = spec.reward
     env = gym.make(spec.env_id, **kwargs)
-    if cfg.safety:
+    if cfg.safety != "off":
         from truck_lanes.envs.safety import SafetyWrapper
 
-        env = SafetyWrapper(env)
+        env = SafetyWrapper(env, mode=cfg.safety)
     return env
+
+
+def _shield_with_q_values(env: Any, model: DoubleDQN) -> None:
+    """Give a shield under ``env`` the learner's Q-values.
+
+    It then executes the highest-Q safe action, as it does for a model in evaluation
+    (docs/safety.md).
+    """
+    from truck_lanes.envs.safety import SafetyWrapper
+
+    inner = env.envs[0] if hasattr(env, "envs") else env
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, SafetyWrapper):
+            inner.q_values = model.q_values_of
+            return
+        inner = inner.env
 
 
 def make_model(cfg: RunConfig, env: gym.Env | Any, **overrides: Any) -> DoubleDQN:
@@ -290,6 +307,9 @@ def resume_differences(cfg: RunConfig, run_dir: Path) -> list[str]:
             old = None
     new = config_tree(cfg)
     diffs = []
+    if old is not None and isinstance(old.get("safety"), bool):
+        # Stored before the modes existed: false was no layer, true the rule layer.
+        old["safety"] = "rules" if old["safety"] else "off"
     if old is not None:
         diffs = config_differences(old, new, config_tree(RunConfig()), RESUME_MAY_CHANGE)
     record = RunRecord.read(run_dir)
@@ -469,6 +489,7 @@ def _train(
         write_config_record(cfg, run_dir)
         model = make_model(cfg, env)
     setattr(model, ENV_SPEC_ATTR, spec.to_json())
+    _shield_with_q_values(env, model)
 
     sha, _ = git_commit()
     record = RunRecord(
@@ -481,7 +502,7 @@ def _train(
         truck_lanes_version=truck_lanes.__version__,
         git_commit=sha,
         # Readers such as experiments/ tell a PER or shielded run from a grid run by these.
-        extra={"replay": cfg.replay.name, "safety": bool(cfg.safety)},
+        extra={"replay": cfg.replay.name, "safety": cfg.safety},
     )
     wall_before = 0.0
     if previous is not None:

@@ -12,7 +12,14 @@ from truck_lanes.envs.evaluation import (
     run_episodes,
 )
 from truck_lanes.envs.policies import Policy, make_policy
-from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer, SafetyParams, SafetyWrapper
+from truck_lanes.envs.safety import (
+    INTERVENTIONS,
+    SHIELD_INTERVENTIONS,
+    LookaheadShield,
+    SafetyLayer,
+    SafetyParams,
+    SafetyWrapper,
+)
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
     RewardParams,
@@ -30,9 +37,11 @@ __all__ = [
     "INTERVENTIONS",
     "PI_HIST_EDGES",
     "SCENARIOS",
+    "SHIELD_INTERVENTIONS",
     "EpisodeStats",
     "EvalResult",
     "LookaheadPlanner",
+    "LookaheadShield",
     "PlannerParams",
     "Policy",
     "RewardParams",

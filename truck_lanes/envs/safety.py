@@ -21,8 +21,8 @@ shielded training. Both map actions to actions of the same space.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -35,9 +35,6 @@ from truck_lanes.sim.layout import E_COLS, V_COLS
 from truck_lanes.sim.lookahead import BRAKE, FOLLOW, PASS, build_futures, shield_rollout
 from truck_lanes.sim.shield import (
     HEADWAY,
-    LANE_GAP,
-    OFF_ROAD,
-    ONCOMING,
     Q_CHANGE_TIME,
     Q_COLS,
     Q_HEADWAY,
@@ -110,9 +107,14 @@ class SafetyParams:
     a stopped leader (under 3 s) and a lane change (about 3 s); tuned on seeds apart from
     the evaluation's (docs/safety.md, "Tuning") [s]."""
     horizon_overtake: float = 12.0
-    """Shield: length of each lookahead when overtaking. Covers an abort from the oncoming
-    lane (brake, let the passed car by, change back: under 10 s) with the oncoming car's
-    approach; tuned on seeds apart from the evaluation's [s]."""
+    """Shield: length of each lookahead of Agent2 when overtaking. Covers an abort from the
+    oncoming lane (brake, let the passed car by, change back: under 10 s) with the oncoming
+    car's approach; tuned on seeds apart from the evaluation's [s]."""
+    horizon_overtake_agent1: float = 24.0
+    """Shield: the same for Agent1, which cannot brake below the IDM and passes at the
+    IDM's acceleration: its pass of a slow car takes over 20 s, and a lookahead that ends
+    before the pass does refuses it (12 s: p̃ 1.048 against 1.092 unshielded on the tuning
+    seeds) [s]."""
     futures: tuple[str, ...] = FUTURES
     """Shield: the futures every safe action must survive, from :data:`FUTURES`: the sensed
     cars at constant speed (what they do now), and all of them speeding up to
@@ -137,9 +139,11 @@ class SafetyParams:
                 continue
             if value is not None and not value >= 0:
                 raise ValueError(f"safety.{f.name}={value!r} is out of range: allowed >= 0")
-        for name in ("horizon_highway", "horizon_overtake"):
+        for name in ("horizon_highway", "horizon_overtake", "horizon_overtake_agent1"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"safety.{name}={getattr(self, name)!r} is out of range: allowed > 0")
+                raise ValueError(
+                    f"safety.{name}={getattr(self, name)!r} is out of range: allowed > 0"
+                )
 
     def pack(self, sim: BatchedSim) -> np.ndarray:
         """The thresholds as the float64 vector that the compiled checks read."""
@@ -235,7 +239,10 @@ class LookaheadShield:
     def horizon_steps(self, sim: BatchedSim) -> int:
         """Decisions per lookahead."""
         pr = self.params
-        h = pr.horizon_overtake if sim.params.scenario.kind == "overtake" else pr.horizon_highway
+        if sim.params.scenario.kind != "overtake":
+            h = pr.horizon_highway
+        else:
+            h = pr.horizon_overtake_agent1 if self.agent == "agent1" else pr.horizon_overtake
         return max(1, round(h / sim.params.decision_interval))
 
     def check(
@@ -282,9 +289,9 @@ class LookaheadShield:
             oncoming, pr.pass_clear_ahead, self.horizon_steps(sim), survived, ok,
         )  # fmt: skip
         self.rollouts += m_n
-        ok4 = ok.reshape(n, k_n, c_n, f_n)
-        safe = ok4.all(axis=3).any(axis=2)
-        survival = survived.reshape(n, k_n, c_n, f_n).min(axis=3).max(axis=2)
+        ok4: np.ndarray = ok.reshape(n, k_n, c_n, f_n)
+        safe: np.ndarray = np.all(ok4, axis=3).any(axis=2)
+        survival: np.ndarray = survived.reshape(n, k_n, c_n, f_n).min(axis=3).max(axis=2)
         return safe, survival
 
 
@@ -326,7 +333,7 @@ def shield_actions(
         rank = np.empty(n_actions)
         rank[list(SAFE_ORDER[shield.agent])] = -np.arange(n_actions)
         pref = np.broadcast_to(rank, (bad.size, n_actions))
-    any_safe = safe_all.any(axis=1)
+    any_safe: np.ndarray = np.any(safe_all, axis=1)
     # Among safe actions the preference decides; with none, the longest survival, then it.
     order = np.argsort(-pref, axis=1, kind="stable")
     key = np.where(any_safe[:, None], safe_all, survival == survival.max(axis=1, keepdims=True))

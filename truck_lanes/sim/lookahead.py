@@ -16,9 +16,9 @@ from numba import njit
 from truck_lanes.sim.core import advance, command
 from truck_lanes.sim.layout import (
     E_COLL,
+    E_DIST,
     E_DONE,
     E_OFF,
-    E_DIST,
     E_SET,
     E_TIME,
     P_DMAX,
