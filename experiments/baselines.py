@@ -205,6 +205,9 @@ def main() -> None:
                 rows.append({**kept[key], "kept": True})
                 continue
             rows.append(row(pol, scenario, args.episodes, sim, kind, args.seed_base, safety=mode))
+            # Written after every row: a run stopped part-way leaves its rows for --keep.
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            pd.DataFrame(rows).to_csv(csv.with_suffix(".partial.csv"), index=False)
 
     shipped = models(tuple(args.versions.split(",")))
     for scenario in ("highway", "overtake"):
@@ -222,6 +225,7 @@ def main() -> None:
     df = pd.DataFrame(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(csv, index=False)
+    csv.with_suffix(".partial.csv").unlink(missing_ok=True)
     args.out.with_suffix(".md").write_text(markdown(df, args))
     print(f"wrote {args.out.with_suffix('.csv')} and {args.out.with_suffix('.md')} in {wall:.0f} s")
 

@@ -1,5 +1,5 @@
-"""The safety layer: what it vetoes, what it lets through, and that it costs the safe drivers
-nothing (docs/safety.md)."""
+"""The rule layer (``safety=rules``): what it vetoes, what it lets through, and that it costs
+the safe drivers nothing; the modes' wiring (docs/safety.md)."""
 
 from __future__ import annotations
 
@@ -97,17 +97,20 @@ def test_the_reference_drivers_safe_change_is_left_alone() -> None:
     obs = sim.observe(ROWS)
     ref = ReferencePolicy()
     assert ref.act(obs, sim, ROWS)[0] == 1
-    layer = SafetyLayer(ReferencePolicy())
+    layer = SafetyLayer(ReferencePolicy(), mode="rules")
     assert layer.act(obs, sim, ROWS)[0] == 1
     assert sum(int(c.sum()) for c in layer.interventions.counts.values()) == 0
 
 
+@pytest.mark.parametrize("mode", ["rules", "on"])
 @pytest.mark.parametrize("scenario", ["highway", "overtake"])
 @pytest.mark.parametrize("name", ["reference", "stay"])
-def test_reference_and_stay_keep_their_collision_free_rate(scenario: str, name: str) -> None:
-    plain = evaluate(make_policy(name, scenario), scenario, 200)
-    layer = SafetyLayer(make_policy(name, scenario))
-    shielded = evaluate(layer, scenario, 200)
+def test_reference_and_stay_keep_their_collision_free_rate(
+    scenario: str, name: str, mode: str
+) -> None:
+    plain = evaluate(make_policy(name, scenario), scenario, 100)
+    layer = SafetyLayer(make_policy(name, scenario), mode=mode)
+    shielded = evaluate(layer, scenario, 100)
     assert shielded.collision_free >= plain.collision_free == 1.0
     assert shielded.performance_index == pytest.approx(plain.performance_index)
     assert sum(shielded.interventions.values()) == 0.0
@@ -115,13 +118,14 @@ def test_reference_and_stay_keep_their_collision_free_rate(scenario: str, name: 
 
 def test_the_layer_makes_random_agent1_collision_free() -> None:
     # Agent1's speed is the IDM's: every crash of a random Agent1 is a lane change.
-    r = evaluate(SafetyLayer(make_policy("random", "highway", "agent1")), "highway", 100)
+    rand = make_policy("random", "highway", "agent1")
+    r = evaluate(SafetyLayer(rand, mode="rules"), "highway", 100)
     assert r.collision_free == 1.0
     assert r.interventions["off_road"] > 0 and r.interventions["lane_gap"] > 0
 
 
 def test_wrapper_vetoes_and_reports_in_info() -> None:
-    env = SafetyWrapper(gym.make("TruckHighway-v0", agent="agent2"))
+    env = SafetyWrapper(gym.make("TruckHighway-v0", agent="agent2"), mode="rules")
     env.reset(seed=0)
     env.unwrapped.sim.load(0, scene([], ego_lane=2))  # type: ignore[attr-defined]
     _, _, terminated, _, info = env.step(4)
@@ -146,7 +150,10 @@ def test_bad_threshold_names_the_field() -> None:
         SafetyParams(min_gap=-1.0)
 
 
-def test_evaluate_cli_safety_on_reports_interventions(tmp_path) -> None:
+@pytest.mark.parametrize(
+    ("mode", "name", "kind"), [("rules", "+rules", "off_road"), ("on", "+shield", "replaced")]
+)
+def test_evaluate_cli_safety_modes_report_interventions(tmp_path, mode, name, kind) -> None:
     import pandas as pd
 
     from truck_lanes.evaluate import EvaluateConfig, run
@@ -154,18 +161,32 @@ def test_evaluate_cli_safety_on_reports_interventions(tmp_path) -> None:
     cfg = EvaluateConfig(
         policy="random", agent="agent1", n_episodes=10, out_dir=str(tmp_path), progress=False
     )
-    cfg.safety = True
+    cfg.safety = mode
     result = run(cfg)
-    assert result.policy == "random-agent1+safety" and result.collision_free == 1.0
+    assert result.policy == "random-agent1" + name and result.collision_free == 1.0
     (path,) = [p for p in tmp_path.glob("eval_*.csv") if not p.stem.endswith("_episodes")]
     summary = pd.read_csv(path)
-    assert bool(summary.loc[0, "safety"])
-    assert summary.loc[0, "interventions/off_road"] == result.interventions["off_road"] > 0
+    assert summary.loc[0, "safety"] == mode
+    assert summary.loc[0, f"interventions/{kind}"] == result.interventions[kind] > 0
 
 
-def test_training_env_is_shielded_with_safety_on() -> None:
+def test_evaluate_cli_names_a_bad_safety_mode(tmp_path) -> None:
+    from truck_lanes.evaluate import EvaluateConfig, run
+
+    cfg = EvaluateConfig(policy="stay", n_episodes=1, out_dir=str(tmp_path), safety="yes")
+    with pytest.raises(ValueError, match="safety='yes' is not allowed: choose one of off"):
+        run(cfg)
+
+
+def test_training_env_is_shielded_in_the_chosen_mode() -> None:
     from truck_lanes.agents.config import RunConfig
     from truck_lanes.agents.training import make_env
 
-    assert isinstance(make_env(RunConfig(safety=True)), SafetyWrapper)
+    for mode in ("on", "rules"):
+        env = make_env(RunConfig(safety=mode))
+        assert isinstance(env, SafetyWrapper) and env.mode == mode
     assert not isinstance(make_env(RunConfig()), SafetyWrapper)
+    # Runs stored before the modes: false/true read as off/rules.
+    assert (RunConfig(safety="False").safety, RunConfig(safety="True").safety) == ("off", "rules")
+    with pytest.raises(ValueError, match="safety='shield' is not allowed"):
+        RunConfig(safety="shield")

@@ -252,8 +252,8 @@ class LookaheadShield:
 
         Returns:
             ``safe`` ``(len(rows), K)``: some continuation survives (and, overtaking, ends out
-            of the oncoming lane) in every future; ``survival`` ``(len(rows), K)``: the most
-            decisions survived over the continuations, each counted in its worst future.
+            of the oncoming lane) in every future; ``survival`` ``(len(rows), K)``: the longest
+            time survived over the continuations, each in its worst future [s].
         """
         conts = np.array(self.continuations(sim), dtype=np.int64)
         speeds_f = self.future_speeds(sim)
@@ -280,7 +280,7 @@ class LookaheadShield:
         # Copy m = ((r * K + k) * C + c) * F + f.
         first = np.repeat(candidates.reshape(-1), c_n * f_n)
         cont = np.tile(np.repeat(conts, f_n), n * k_n)
-        survived = np.zeros(m_n, dtype=np.int64)
+        survived = np.zeros(m_n)
         ok = np.zeros(m_n, dtype=np.bool_)
         shield_rollout(
             veh, ego, starts, speeds, sim.p, q,

@@ -22,6 +22,8 @@ from truck_lanes.sim.layout import (
     E_SET,
     E_TIME,
     P_DMAX,
+    P_DT,
+    P_NSUB,
     P_TIME_LIMIT,
     V_ACTIVE,
     V_PTR,
@@ -107,9 +109,9 @@ def shield_rollout(
 ) -> None:
     """Simulate every copy ``m`` for ``steps`` decisions: first its command, then its rule.
 
-    Writes ``survived[m]``, the decisions completed without a collision or an off-road press
-    (``steps`` for a copy that survives), and ``ok[m]``: it survived and, where
-    ``oncoming_lane >= 0``, ends with the setpoint out of the oncoming lane. A copy whose
+    Writes ``survived[m]``, the simulated time before a collision or an off-road press
+    (``steps`` decision intervals for a copy that survives) [s], and ``ok[m]``: it survived
+    and, where ``oncoming_lane >= 0``, ends with the setpoint out of the oncoming lane. A copy whose
     episode would end (d_max or the time limit) before the horizon survives: nothing after
     the end counts.
     """
@@ -122,8 +124,11 @@ def shield_rollout(
     back_passed = np.zeros(n, dtype=np.int64)
     live = np.ones(n, dtype=np.bool_)
     ended = np.zeros(n, dtype=np.bool_)
+    t0 = np.empty(n)
+    interval = p[P_DT] * p[P_NSUB]
     for m in range(n):
-        survived[m] = steps
+        survived[m] = steps * interval
+        t0[m] = ego[m, E_TIME]
     for t in range(steps):
         if t == 0:
             for m in range(n):
@@ -166,7 +171,7 @@ def shield_rollout(
         for m in range(n):
             if live[m] and (ego[m, E_COLL] != 0.0 or ego[m, E_OFF] != 0.0):
                 live[m] = False
-                survived[m] = t
+                survived[m] = ego[m, E_TIME] - t0[m]
             elif live[m] and (ego[m, E_DIST] >= p[P_DMAX] or ego[m, E_TIME] >= p[P_TIME_LIMIT]):
                 live[m] = False
                 ended[m] = True
