@@ -80,75 +80,65 @@ def test_unknown_agent_is_named() -> None:
         ScriptedDriver("agent3")
 
 
-def test_models_only_keeps_the_drivers_rows_and_refuses_what_it_cannot_reuse(tmp_path) -> None:
+def test_keep_reuses_rows_of_the_same_episodes_and_reads_old_csvs(tmp_path) -> None:
     import pandas as pd
 
     from experiments import baselines as bl
 
     csv = tmp_path / "baselines.csv"
-    with pytest.raises(SystemExit, match="does not exist; run without it first"):
-        bl.kept_driver_rows(csv, 1000)
+    with pytest.raises(SystemExit, match="does not exist"):
+        bl.kept_rows(csv, 1000, bl.EVAL_SEED_BASE)
+    # A CSV written before the modes: safety True/False and "+safety" names, no seed_base.
     rows = [
-        {"scenario": s, "policy": p, "kind": k, "episodes": 1000, "ms_per_decision": m}
-        for s in ("highway", "overtake")
-        for p, k, m in (
-            ("reference", "reference", float("nan")),
-            ("planner-agent2", "oracle planner", 9.0),
-            ("0.2 agent2-cnn/seed0", "trained model", float("nan")),
+        {"scenario": "overtake", "policy": p, "kind": "trained model", "safety": on,
+         "episodes": n, "performance_index": 1.0, "ms_per_decision": float("nan")}
+        for p, on, n in (
+            ("0.2 agent2-cnn/seed0", False, 1000),
+            ("0.2 agent2-cnn/seed0+safety", True, 1000),
+            ("0.2 agent2-cnn/seed1", False, 200),
         )
-    ]
+    ]  # fmt: skip
     pd.DataFrame(rows).to_csv(csv, index=False)
-    kept = bl.kept_driver_rows(csv, 1000)
-    assert [r["policy"] for r in kept["highway"]] == ["reference", "planner-agent2"]
-    assert "ms_per_decision" not in kept["overtake"][0]  # NaN cells are dropped
-    assert kept["overtake"][1]["ms_per_decision"] == 9.0
-    with pytest.raises(SystemExit, match="made with --episodes \\[1000\\], not 50"):
-        bl.kept_driver_rows(csv, 50)
-    pd.DataFrame(rows[3:]).to_csv(csv, index=False)
-    with pytest.raises(SystemExit, match="no highway driver rows"):
-        bl.kept_driver_rows(csv, 1000)
+    kept = bl.kept_rows(csv, 1000, bl.EVAL_SEED_BASE)
+    assert sorted(kept) == [
+        ("overtake", "0.2 agent2-cnn/seed0", "off"),
+        ("overtake", "0.2 agent2-cnn/seed0+rules", "rules"),
+    ]
+    assert "ms_per_decision" not in kept["overtake", "0.2 agent2-cnn/seed0", "off"]
+    assert bl.kept_rows(csv, 1000, 3_000_000_000) == {}
 
 
-def test_new_models_reuses_the_rows_of_evaluated_models_and_variants_pool_their_seeds(
-    tmp_path,
-) -> None:
+def test_variants_pool_their_seeds_per_mode() -> None:
     import pandas as pd
 
     from experiments import baselines as bl
 
-    def model_row(policy: str, safety: bool, fails: int, p: float) -> dict:
+    def model_row(policy: str, mode: str, fails: int, p: float) -> dict:
+        suffix = {"off": "", "rules": "+rules", "on": "+shield"}[mode]
         return {
             "scenario": "overtake",
-            "policy": policy + ("+safety" if safety else ""),
+            "policy": policy + suffix,
             "kind": "trained model",
-            "safety": safety,
-            "episodes": 1000,
+            "safety": mode,
             "collision_free_%": 100 - fails / 10,
             "collisions": fails,
             "off_road": 0,
             "performance_index": p,
-            "ms_per_decision": float("nan"),
         }
 
-    rows = [
-        model_row("0.2 agent2-cnn/seed0", False, 10, 1.2),
-        model_row("0.2 agent2-cnn/seed0", True, 0, 1.0),
-        model_row("0.2 agent2-cnn/seed1", False, 30, 1.1),
-        model_row("0.2 agent2-cnn/seed1", True, 2, 0.9),
-        model_row("0.2 agent1-cnn/seed0", False, 1, 1.05),
-        model_row("0.2 agent1-cnn/seed0", True, 1, 1.01),
-    ]
-    csv = tmp_path / "baselines.csv"
-    pd.DataFrame(rows).to_csv(csv, index=False)
-    kept = bl.kept_model_rows(csv)
-    seed1 = kept["overtake"]["0.2 agent2-cnn/seed1"]
-    assert [r["policy"] for r in seed1] == ["0.2 agent2-cnn/seed1", "0.2 agent2-cnn/seed1+safety"]
-    assert "ms_per_decision" not in seed1[0]
-    df = pd.DataFrame(rows)
-    off, on = df[~df["safety"]], df[df["safety"]]
-    lines = bl.variant_lines(off, on)
-    assert lines[0].startswith("- agent1-cnn (1 models): failed episodes 1 → 1")
+    df = pd.DataFrame(
+        [
+            model_row("0.2 agent2-cnn/seed0", "off", 10, 1.2),
+            model_row("0.2 agent2-cnn/seed0", "on", 0, 1.2),
+            model_row("0.2 agent2-cnn/seed1", "off", 30, 1.1),
+            model_row("0.2 agent2-cnn/seed1", "on", 2, 1.0),
+            model_row("0.2 agent1-cnn/seed0", "off", 1, 1.05),
+            model_row("0.2 agent1-cnn/seed0", "on", 1, 1.01),
+        ]
+    )
+    lines = bl.variant_lines({m: df[df["safety"] == m] for m in ("off", "on")})
+    assert lines[0].startswith("- agent1-cnn (1 models): failed episodes 1 / 1")
     assert lines[1] == (
-        "- agent2-cnn (2 models): failed episodes 40 → 2, collision-free 97.0–99.0 % → "
-        "99.8–100.0 %, mean p̃ 1.150 → 0.950"
+        "- agent2-cnn (2 models): failed episodes 40 / 2, collision-free 97.0–99.0 % / "
+        "99.8–100.0 %, mean p̃ 1.150 / 1.100 (off / on)"
     )
