@@ -1,0 +1,89 @@
+"""Cost of the safety layers: CPU time per decision with ``safety`` off, ``rules`` and ``on``.
+
+Two measurements, each reported with its ratio to ``off`` (docs/safety.md, "Cost"):
+
+- ``env``: steps of one ``TruckHighway-v0`` / ``TruckOvertake-v0`` env with random Agent2
+  actions, plain and under :class:`~truck_lanes.envs.safety.SafetyWrapper` (the cost per
+  step of shielded training, without the learner);
+- ``harness``: a batched evaluation of the scripted Agent2 driver (``--episodes`` episodes,
+  one batch), plain and under :class:`~truck_lanes.envs.safety.SafetyLayer`: CPU time per
+  decision per episode.
+
+Process CPU time (``time.process_time``), so that other load on a shared machine counts less
+than in wall time. Run from the repository root::
+
+    python benchmarks/bench_shield.py [--steps 3000] [--episodes 1000] [--skip-harness]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import truck_lanes  # noqa: F401  (registers the Truck* ids)
+from truck_lanes.envs import SafetyLayer, SafetyWrapper, ScriptedDriver, evaluate
+
+MODES = ("off", "rules", "on")
+
+
+def env_cpu_per_step(env_id: str, mode: str, steps: int) -> float:
+    """CPU seconds per env step with random Agent2 actions (episodes reset as they end)."""
+    env: gym.Env = gym.make(env_id, agent="agent2")
+    if mode != "off":
+        env = SafetyWrapper(env, mode=mode)
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(50):  # compile or load the kernels outside the timing
+        if any(env.step(int(rng.integers(6)))[2:4]):
+            env.reset()
+    t0 = time.process_time()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(6)))
+        if terminated or truncated:
+            env.reset()
+    return (time.process_time() - t0) / steps
+
+
+def harness_cpu_per_decision(scenario: str, mode: str, episodes: int) -> float:
+    """CPU seconds per decision per episode of a batched evaluation of scripted Agent2."""
+    policy = ScriptedDriver("agent2")
+    layered = policy if mode == "off" else SafetyLayer(policy, mode=mode)
+    evaluate(layered, scenario, 2)  # compile or load the kernels outside the timing
+    t0 = time.process_time()
+    r = evaluate(layered, scenario, episodes, seed_base=2_000_000_000)
+    return (time.process_time() - t0) / r.episodes.steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--skip-harness", action="store_true")
+    args = ap.parse_args()
+    for env_id in ("TruckHighway-v0", "TruckOvertake-v0"):
+        base = env_cpu_per_step(env_id, "off", args.steps)
+        for mode in MODES:
+            t = base if mode == "off" else env_cpu_per_step(env_id, mode, args.steps)
+            print(
+                f"env {env_id} agent2 random, safety={mode}: {1e3 * t:.3f} ms CPU per step "
+                f"({t / base:.2f}x off)",
+                flush=True,
+            )
+    if args.skip_harness:
+        return
+    for scenario in ("highway", "overtake"):
+        base = harness_cpu_per_decision(scenario, "off", args.episodes)
+        for mode in MODES:
+            t = base if mode == "off" else harness_cpu_per_decision(scenario, mode, args.episodes)
+            print(
+                f"harness {scenario} scripted-agent2, {args.episodes} episodes, safety={mode}: "
+                f"{1e3 * t:.3f} ms CPU per decision per episode ({t / base:.2f}x off)",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
