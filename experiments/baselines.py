@@ -175,10 +175,13 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("results/baselines"))
     ap.add_argument("--seed-base", type=int, default=EVAL_SEED_BASE)
-    ap.add_argument("--modes", default=",".join(MODES), help="comma-separated: off,rules,on")
+    ap.add_argument(
+        "--modes", default=",".join(MODES), help="comma-separated, in this order: off,rules,on"
+    )
     ap.add_argument("--versions", default="0.1,0.2", help="envs versions of the models")
     ap.add_argument("--keep", type=Path, default=None, help="reuse the matching rows of CSV")
     ap.add_argument("--no-planner", action="store_true", help="leave the planner rows out")
+    ap.add_argument("--no-drivers", action="store_true", help="only the trained models' rows")
     ap.add_argument(
         "--render", action="store_true", help="evaluate nothing; rewrite <out>.md from <out>.csv"
     )
@@ -211,7 +214,7 @@ def main() -> None:
 
     shipped = models(tuple(args.versions.split(",")))
     for scenario in ("highway", "overtake"):
-        for policy, kind in scripted(scenario):
+        for policy, kind in [] if args.no_drivers else scripted(scenario):
             if args.no_planner and isinstance(policy, LookaheadPlanner):
                 continue
             add(policy, scenario, None, kind)
@@ -251,6 +254,8 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
             else ""
         )
         + (f" --keep {args.keep}" if getattr(args, "keep", None) else "")
+        + (" --no-planner" if getattr(args, "no_planner", False) else "")
+        + (" --no-drivers" if getattr(args, "no_drivers", False) else "")
     )
     is_model = df["kind"] == "trained model"
     kept_note = ""
