@@ -238,3 +238,25 @@ def test_every_action_called_safe_survives_every_future(cars, ego_speed: float) 
                 survived &= _survives(future, int(action), brake, steps)
             ok |= survived
         assert ok, f"action {action} called safe, but no continuation survives every future"
+
+
+def test_shielded_training_stores_the_executed_action_and_shields_with_the_learners_q() -> None:
+    from truck_lanes.agents.config import RunConfig
+    from truck_lanes.agents.training import _shield_with_q_values, make_env, make_model
+    from truck_lanes.agents.vec_env import wrap_single_env
+
+    cfg = RunConfig(safety="on")
+    cfg.train.buffer_size = 100
+    env = wrap_single_env(make_env(cfg))
+    model = make_model(cfg, env, compile_update=False)
+    _shield_with_q_values(env, model)
+    wrapper = env.envs[0].env
+    assert isinstance(wrapper, SafetyWrapper) and wrapper.q_values is not None
+    obs = env.reset()
+    assert wrapper.q_values(obs[0]).shape == (6,)
+    model._last_obs = obs
+    infos = [{"safety": {"action": KEEP, "intervention": "replaced", "counts": {}}}]
+    model._store_transition(
+        model.replay_buffer, np.array([LEFT]), obs, np.zeros(1), np.zeros(1, bool), infos
+    )
+    assert int(model.replay_buffer.actions[0].item()) == KEEP
