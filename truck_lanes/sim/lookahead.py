@@ -100,6 +100,7 @@ def shield_rollout(
     first_accel: np.ndarray,
     first_idm: np.ndarray,
     continuation: np.ndarray,
+    pull_at: np.ndarray,
     agent2: bool,
     oncoming_lane: int,
     pass_clear: float,
@@ -108,6 +109,10 @@ def shield_rollout(
     ok: np.ndarray,
 ) -> None:
     """Simulate every copy ``m`` for ``steps`` decisions: first its command, then its rule.
+
+    At decision ``pull_at[m]`` (never where it is below 1) copy ``m`` presses left unless its
+    setpoint is already the oncoming lane: with ``PASS`` as its rule, a close-up at +2 m/s²
+    and then a pull-out, which the lookahead planner searches (the shield passes -1).
 
     Writes ``survived[m]``, the simulated time before a collision or an off-road press
     (``steps`` decision intervals for a copy that survives) [s], and ``ok[m]``: it survived
@@ -148,6 +153,8 @@ def shield_rollout(
                 lat = 0
                 if oncoming_lane >= 0:
                     lat = back_passed[m] if c == PASS else back_now[m]
+                if t == pull_at[m] and int(ego[m, E_SET]) != oncoming_lane:
+                    lat = 1
                 lateral[m] = lat
                 if not agent2:
                     use_idm[m] = True
