@@ -23,9 +23,10 @@ def blocked_scene():
     )
 
 
-def test_planner_brakes_when_braking_is_the_only_good_move() -> None:
+@pytest.mark.parametrize("search", ["idm", "shield"])
+def test_planner_brakes_when_braking_is_the_only_good_move(search: str) -> None:
     sim = sim_with(blocked_scene())
-    planner = LookaheadPlanner("agent2")
+    planner = LookaheadPlanner("agent2", PlannerParams(search=search))
     assert planner.act(sim.observe(ROWS), sim, ROWS)[0] == BRAKE9
 
 
@@ -44,11 +45,12 @@ def test_in_that_scene_every_other_move_crashes(action: int) -> None:
     assert crashed
 
 
-def test_planner_overtakes_when_the_oncoming_lane_is_clear() -> None:
+@pytest.mark.parametrize("search", ["idm", "shield"])
+def test_planner_overtakes_when_the_oncoming_lane_is_clear(search: str) -> None:
     params = make_sim_params("overtake")
     sc = scene([(8.25 + 20.0 + 2.4, 0, 15.0)], ego_lane=0, ego_speed=15.0)
     sim = sim_with(sc, params, n_slots=3)
-    planner = LookaheadPlanner("agent2", PlannerParams(horizon=15.0))
+    planner = LookaheadPlanner("agent2", PlannerParams(horizon=15.0, search=search))
     table = action_table("agent2")
     lanes = []
     for _ in range(30):
@@ -71,6 +73,11 @@ def test_scripted_drivers_change_lanes_early_when_the_next_lane_is_clear() -> No
     obs = sim.observe(ROWS)
     assert ScriptedDriver("agent2").act(obs, sim, ROWS)[0] in (LEFT, RIGHT)
     assert ScriptedDriver("agent1").act(obs, sim, ROWS)[0] in (1, 2)
+
+
+def test_unknown_planner_search_is_named() -> None:
+    with pytest.raises(ValueError, match=r"planner\.search='dfs' is not allowed"):
+        PlannerParams(search="dfs")
 
 
 def test_unknown_agent_is_named() -> None:

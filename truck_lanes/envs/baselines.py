@@ -22,8 +22,17 @@ import numpy as np
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table
 from truck_lanes.sim.core import BatchedSim
 from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, E_OFF, E_SET, V_V
+from truck_lanes.sim.lookahead import BRAKE, FOLLOW, PASS, shield_rollout
 from truck_lanes.sim.rollout import rollout
-from truck_lanes.sim.shield import Q_COLS, Q_HORIZON, Q_ONCOMING_LANE, Q_RANGE, Q_RETURN_GAP
+from truck_lanes.sim.shield import (
+    Q_COLS,
+    Q_HORIZON,
+    Q_MIN_GAP,
+    Q_ONCOMING_LANE,
+    Q_RANGE,
+    Q_REACTION,
+    Q_RETURN_GAP,
+)
 
 KEEP, BRAKE2, BRAKE9, ACCEL2, LEFT, RIGHT = range(6)
 STAY, A1_LEFT, A1_RIGHT = range(3)
@@ -237,6 +246,18 @@ class PlannerParams:
     exposure_cost: float = 0.3
     """Overtaking: cost per decision with the setpoint in the oncoming lane, so that the
     planner changes back now rather than leave it to a later decision [-]."""
+    search: str = "idm"
+    """Continuations after the first action: ``"idm"`` (the IDM, or +2 m/s² while it would
+    not brake, changing back when the gap allows) or ``"shield"`` (the lookahead shield's
+    follow / brake / pass, plus a close-up at +2 m/s² then a pull-out at each decision of
+    ``pull_out_at``: a search that can close up and then pull out; docs/baselines.md) [-]."""
+    pull_out_at: tuple[int, ...] = (1, 2, 3, 5)
+    """``search="shield"``: decisions after the first at which a close-up continuation
+    presses left [-]."""
+
+    def __post_init__(self) -> None:
+        if self.search not in ("idm", "shield"):
+            raise ValueError(f"planner.search={self.search!r} is not allowed: choose idm or shield")
 
 
 class LookaheadPlanner:
@@ -271,13 +292,16 @@ class LookaheadPlanner:
         _check_agent(agent)
         self.agent = agent
         self.params = params or PlannerParams()
-        self.name = f"planner-{agent}-{self.params.horizon:g}s"
+        search = "" if self.params.search == "idm" else f"-{self.params.search}"
+        self.name = f"planner-{agent}-{self.params.horizon:g}s{search}"
         self._n_actions = len(ACTION_NAMES[agent])
         self.decisions = 0
         """Decisions taken (rows times calls), for the time per decision."""
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """The first action of the best candidate, per row."""
+        if self.params.search == "shield":
+            return self._act_shield_search(sim, rows)
         pr = self.params
         table = action_table(self.agent)
         sc = sim.params.scenario
@@ -326,3 +350,59 @@ class LookaheadPlanner:
         best = np.argmax(score, axis=0)
         self.decisions += n
         return first[best].astype(np.int64)
+
+    def _act_shield_search(self, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+        """``search="shield"``: every action × the shield's continuations and the pull-outs.
+
+        Each candidate is rolled out on an oracle copy of the rows (the cars' own future
+        speed trajectories) by :func:`~truck_lanes.sim.lookahead.shield_rollout`; the score is
+        :meth:`act`'s with the exposure of the first decision only, and an action scores its
+        best continuation.
+        """
+        pr = self.params
+        table = action_table(self.agent)
+        sc = sim.params.scenario
+        overtake = sc.kind == "overtake"
+        conts: list[tuple[int, int]] = [(FOLLOW, -1), (PASS, -1)]
+        if self.agent == "agent2":
+            conts.insert(1, (BRAKE, -1))
+        conts += [(PASS, k) for k in pr.pull_out_at]
+        n = len(rows)
+        rows = np.asarray(rows, dtype=np.int64)
+        oncoming = sc.n_lanes - 1 if overtake else -1
+        q = np.zeros(Q_COLS)
+        q[Q_RANGE], q[Q_MIN_GAP], q[Q_REACTION] = 1e9, 2.0, 1.0
+        q[Q_ONCOMING_LANE] = oncoming
+        steps = max(1, round(pr.horizon / sim.params.decision_interval))
+        # Read-only in the rollouts: one copy of the rows' trajectories serves every candidate.
+        starts, speeds = sim.starts[rows], sim.speeds[rows]
+        d0 = sim.ego[rows, E_DIST]
+        near0 = sim.ego[rows, E_NEAR_COUNT]
+        best = np.full((self._n_actions, n), -np.inf)
+        survived = np.zeros(n)
+        ok = np.zeros(n, dtype=np.bool_)
+        for a in range(self._n_actions):
+            for cont, pull in conts:
+                veh, ego = sim.veh[rows].copy(), sim.ego[rows].copy()
+                shield_rollout(
+                    veh, ego, starts, speeds, sim.p, q,
+                    np.full(n, table.lateral[a], dtype=np.int64), np.full(n, table.accel[a]),
+                    np.full(n, table.use_idm[a], dtype=np.bool_), np.full(n, cont, dtype=np.int64),
+                    np.full(n, pull, dtype=np.int64), True, self.agent == "agent2", oncoming,
+                    PASSED, steps, survived, ok,
+                )  # fmt: skip
+                crashed = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
+                score = (ego[:, E_DIST] - d0 + pr.tail * veh[:, 0, V_V]) / 25.0
+                score -= pr.near_cost * (ego[:, E_NEAR_COUNT] - near0)
+                score -= pr.collision_cost * crashed
+                if overtake:
+                    score -= pr.stranded_cost * ((ego[:, E_SET] == oncoming) & ~crashed)
+                    # The first decision's exposure: change back now, not at a later one.
+                    out_now = sim.ego[rows, E_SET] + table.lateral[a] == oncoming
+                    score -= pr.exposure_cost * out_now
+                best[a] = np.maximum(best[a], score)
+        best -= pr.lane_change_cost * (table.lateral != 0)[:, None]
+        hard = np.maximum(-table.accel * ~table.use_idm, 0.0) / 9.0
+        best -= pr.brake_cost * hard[:, None]
+        self.decisions += n
+        return np.argmax(best, axis=0).astype(np.int64)

@@ -286,7 +286,7 @@ class LookaheadShield:
             veh, ego, starts, speeds, sim.p, q,
             self.table.lateral[first].astype(np.int64), self.table.accel[first].astype(float),
             self.table.use_idm[first].astype(np.bool_), cont, np.full(m_n, -1, dtype=np.int64),
-            self.agent == "agent2",
+            False, self.agent == "agent2",
             oncoming, pr.pass_clear_ahead, self.horizon_steps(sim), survived, ok,
         )  # fmt: skip
         self.rollouts += m_n

@@ -25,6 +25,7 @@ from truck_lanes.sim.layout import (
     P_DT,
     P_NSUB,
     P_TIME_LIMIT,
+    P_VMAX,
     V_ACTIVE,
     V_PTR,
     V_V,
@@ -32,7 +33,7 @@ from truck_lanes.sim.layout import (
     V_X,
     ego_extent,
 )
-from truck_lanes.sim.leaders import ego_idm
+from truck_lanes.sim.leaders import ego_idm, ego_idm_towards, neighbour_in_lane
 from truck_lanes.sim.shield import return_right
 
 # Continuations.
@@ -101,6 +102,7 @@ def shield_rollout(
     first_idm: np.ndarray,
     continuation: np.ndarray,
     pull_at: np.ndarray,
+    pass_free: bool,
     agent2: bool,
     oncoming_lane: int,
     pass_clear: float,
@@ -112,7 +114,9 @@ def shield_rollout(
 
     At decision ``pull_at[m]`` (never where it is below 1) copy ``m`` presses left unless its
     setpoint is already the oncoming lane: with ``PASS`` as its rule, a close-up at +2 m/s²
-    and then a pull-out, which the lookahead planner searches (the shield passes -1).
+    and then a pull-out, which the lookahead planner searches (the shield passes -1). With
+    ``pass_free``, ``PASS`` in the oncoming lane accelerates by the IDM of that lane alone,
+    not braking for the car it passes (the planner's pass; the shield's brakes for it).
 
     Writes ``survived[m]``, the simulated time before a collision or an off-road press
     (``steps`` decision intervals for a copy that survives) [s], and ``ok[m]``: it survived
@@ -149,7 +153,11 @@ def shield_rollout(
                     continue
                 c = continuation[m]
                 rear, front, lo, hi = ego_extent(veh, ego, m, p)
-                a_idm = ego_idm(veh, ego, m, rear, front, lo, hi, p)
+                if pass_free and c == PASS and int(ego[m, E_SET]) == oncoming_lane:
+                    lead = neighbour_in_lane(veh, m, oncoming_lane, 0.5 * (rear + front), True, -1)
+                    a_idm = ego_idm_towards(veh, m, lead, front, p[P_VMAX], p)
+                else:
+                    a_idm = ego_idm(veh, ego, m, rear, front, lo, hi, p)
                 lat = 0
                 if oncoming_lane >= 0:
                     lat = back_passed[m] if c == PASS else back_now[m]
