@@ -248,9 +248,10 @@ class PlannerParams:
     planner changes back now rather than leave it to a later decision [-]."""
     search: str = "idm"
     """Continuations after the first action: ``"idm"`` (the IDM, or +2 m/s² while it would
-    not brake, changing back when the gap allows) or ``"shield"`` (the lookahead shield's
-    follow / brake / pass, plus a close-up at +2 m/s² then a pull-out at each decision of
-    ``pull_out_at``: a search that can close up and then pull out; docs/baselines.md) [-]."""
+    not brake, changing back when the gap allows) or ``"shield"`` (those, and the lookahead
+    shield's follow / brake / pass, plus a close-up at +2 m/s² then a pull-out at each
+    decision of ``pull_out_at``: a search that can close up and then pull out;
+    docs/baselines.md) [-]."""
     pull_out_at: tuple[int, ...] = (1, 2, 3, 5)
     """``search="shield"``: decisions after the first at which a close-up continuation
     presses left [-]."""
@@ -300,8 +301,15 @@ class LookaheadPlanner:
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """The first action of the best candidate, per row."""
+        score = self._idm_scores(sim, rows)
         if self.params.search == "shield":
-            return self._act_shield_search(sim, rows)
+            score = np.maximum(score, self._shield_scores(sim, rows))
+        # The first action wins ties: actions are ordered with "keep"/"stay" first.
+        self.decisions += len(rows)
+        return np.argmax(score, axis=0).astype(np.int64)
+
+    def _idm_scores(self, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+        """Per action and row ``(n_actions, len(rows))``: its best ``"idm"`` candidate's score."""
         pr = self.params
         table = action_table(self.agent)
         sc = sim.params.scenario
@@ -346,12 +354,12 @@ class LookaheadPlanner:
         score -= pr.lane_change_cost * (table.lateral[first] != 0)[:, None]
         hard = np.maximum(-table.accel[first] * ~table.use_idm[first], 0.0) / 9.0
         score -= pr.brake_cost * hard[:, None]
-        # The first candidate wins ties: candidates are ordered with "keep"/"stay" first.
-        best = np.argmax(score, axis=0)
-        self.decisions += n
-        return first[best].astype(np.int64)
+        per_action = np.full((self._n_actions, n), -np.inf)
+        for k, a in enumerate(first):
+            per_action[a] = np.maximum(per_action[a], score[k])
+        return per_action
 
-    def _act_shield_search(self, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+    def _shield_scores(self, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """``search="shield"``: every action × the shield's continuations and the pull-outs.
 
         Each candidate is rolled out on an oracle copy of the rows (the cars' own future
@@ -404,5 +412,4 @@ class LookaheadPlanner:
         best -= pr.lane_change_cost * (table.lateral != 0)[:, None]
         hard = np.maximum(-table.accel * ~table.use_idm, 0.0) / 9.0
         best -= pr.brake_cost * hard[:, None]
-        self.decisions += n
-        return np.argmax(best, axis=0).astype(np.int64)
+        return best
