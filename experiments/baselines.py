@@ -66,6 +66,10 @@ def scripted(scenario: str) -> list[tuple[Policy, str]]:
         (ScriptedDriver("agent1"), "scripted, observation only"),
         (ScriptedDriver("agent2"), "scripted, observation only"),
         (LookaheadPlanner("agent2", PlannerParams(horizon=horizon)), "oracle planner"),
+        (
+            LookaheadPlanner("agent2", PlannerParams(horizon=horizon, search="shield")),
+            "oracle planner, close-up search",
+        ),
     ]
     if scenario == "highway":
         # Agent1's pass at IDM acceleration takes over 20 s: out of the overtaking horizon.
@@ -201,7 +205,9 @@ def main() -> None:
     rows: list[dict] = []
 
     def add(policy: Policy, scenario: str, sim: Any, kind: str) -> None:
-        for mode in modes:
+        searching = isinstance(policy, LookaheadPlanner) and policy.params.search == "shield"
+        # That planner's search holds the shield's continuations: it runs without a layer.
+        for mode in [m for m in modes if m == "off"] if searching else modes:
             pol = layered(policy, mode)
             key = (scenario, pol.name, mode)
             if key in kept:
@@ -263,7 +269,7 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
         n_kept = int(df["kept"].fillna(False).astype(bool).sum())
         kept_note = (
             f" {n_kept} rows (`kept`) come from the `--keep` CSV, made on the same episodes by "
-            "the same policies and layer code"
+            "the same policies and layer code."
         )
     made = (
         f"Made by `{cmd}`: {float(df.loc[~is_model, 'wall_s'].sum()):.0f} s of evaluation for "
