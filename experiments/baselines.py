@@ -38,6 +38,7 @@ import yaml
 
 from truck_lanes.agents import load_policy
 from truck_lanes.envs import (
+    EVAL_SEED_BASE,
     INTERVENTIONS,
     SHIELD_INTERVENTIONS,
     LookaheadPlanner,
@@ -48,7 +49,6 @@ from truck_lanes.envs import (
     evaluate,
     make_policy,
 )
-from truck_lanes.envs.evaluation import EVAL_SEED_BASE
 
 MODEL_ROOTS = (Path("results/archive/v0.1/runs"), Path("results/runs"))
 PLANNER_HORIZON = {"highway": 8.0, "overtake": 15.0}
