@@ -13,6 +13,11 @@ Process CPU time (``time.process_time``), so that other load on a shared machine
 than in wall time. Run from the repository root::
 
     python benchmarks/bench_shield.py [--steps 3000] [--episodes 1000] [--skip-harness]
+        [--skip-env]
+
+A random policy's episodes end at different times under each mode (the rule layer vetoes
+the lane changes that end them early, and a reset costs more than a step), so ``env`` rows
+compare modes on different mixes of steps and resets.
 """
 
 from __future__ import annotations
@@ -24,9 +29,12 @@ import gymnasium as gym
 import numpy as np
 
 import truck_lanes  # noqa: F401  (registers the Truck* ids)
-from truck_lanes.envs import SafetyLayer, SafetyWrapper, ScriptedDriver, evaluate
+from truck_lanes.envs import SafetyLayer, SafetyWrapper, ScriptedDriver, evaluate, make_sim_params
+from truck_lanes.envs.evaluation import reference_episodes
 
 MODES = ("off", "rules", "on")
+SEED_BASE = 2_000_000_000
+"""The tuning seeds of docs/safety.md, apart from the evaluation's."""
 
 
 def env_cpu_per_step(env_id: str, mode: str, steps: int) -> float:
@@ -52,8 +60,10 @@ def harness_cpu_per_decision(scenario: str, mode: str, episodes: int) -> float:
     policy = ScriptedDriver("agent2")
     layered = policy if mode == "off" else SafetyLayer(policy, mode=mode)
     evaluate(layered, scenario, 2)  # compile or load the kernels outside the timing
+    # The reference's episodes (p̃'s denominator) are cached per seed set: outside the timing.
+    reference_episodes(make_sim_params(scenario), SEED_BASE, episodes)
     t0 = time.process_time()
-    r = evaluate(layered, scenario, episodes, seed_base=2_000_000_000)
+    r = evaluate(layered, scenario, episodes, seed_base=SEED_BASE)
     return (time.process_time() - t0) / r.episodes.steps
 
 
@@ -62,8 +72,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--skip-harness", action="store_true")
+    ap.add_argument("--skip-env", action="store_true")
     args = ap.parse_args()
-    for env_id in ("TruckHighway-v0", "TruckOvertake-v0"):
+    for env_id in () if args.skip_env else ("TruckHighway-v0", "TruckOvertake-v0"):
         base = env_cpu_per_step(env_id, "off", args.steps)
         for mode in MODES:
             t = base if mode == "off" else env_cpu_per_step(env_id, mode, args.steps)
