@@ -3,7 +3,8 @@
 Run (from the repository root)::
 
     python experiments/baselines.py [--episodes 1000] [--out results/baselines]
-        [--seed-base N] [--modes off,rules,on] [--versions 0.1,0.2] [--keep CSV] [--render]
+        [--seed-base N] [--modes off,rules,on] [--versions 0.1,0.2] [--keep CSV]
+        [--no-planner] [--no-drivers] [--render]
 
 Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
 Agent2-like), the lookahead planner (an oracle), and every shipped final model, each under
@@ -19,7 +20,9 @@ has seed ``--seed-base + i`` (default the harness's fixed evaluation seeds). Wri
 seed base) for the same policy and mode instead of evaluating it again: a row depends on
 nothing but the policy, the layer and the episodes. Rows of a CSV written before the modes
 existed read as ``safety`` False = ``off`` and True = ``rules`` (its ``+safety`` rows).
-``--render`` evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
+``--no-planner`` leaves the planners out, ``--no-drivers`` every row but the models'. The
+planner with the close-up search runs without a layer (its search holds the shield's
+continuations). ``--render`` evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
 
 Besides the tables, ``<out>.md`` gives per envs version and per variant (``agent2-cnn``, the
 seeds pooled) the failed episodes and the mean p̃ under each mode.
