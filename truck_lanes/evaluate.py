@@ -9,6 +9,7 @@ Examples::
     python -m truck_lanes.evaluate policy=model.zip env=overtake safety=on
     python -m truck_lanes.evaluate policy=model.zip variant=standstill
     python -m truck_lanes.evaluate policy=ensemble.zip uncertainty=cv threshold=0.02
+    python -m truck_lanes.evaluate policy=model.zip env=overtake safety=rules
 
 A model is evaluated on the env it was trained on (docs/runs.md, "Evaluating a run"): the
 spec in its zip, else ``run.json`` or ``.hydra/config.yaml`` beside it. ``env=`` and
@@ -48,10 +49,10 @@ from truck_lanes.cli_common import (
     resolve_env,
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
-from truck_lanes.envs.safety import SafetyLayer
+from truck_lanes.envs.safety import MODES, SafetyLayer
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.params import TRAIN_VARIANT
-from truck_lanes.sim.validation import ParamError, check_range
+from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
 __all__ = ["EvaluateConfig", "main", "output_paths", "run"]
 
@@ -85,8 +86,9 @@ class EvaluateConfig:
     from the policy and env in ``out_dir``, never one that exists."""
     progress: bool = True
     """Show a progress line on a terminal."""
-    safety: bool = False
-    """Run the policy under the safety layer (``safety=on``, docs/safety.md)."""
+    safety: str = "off"
+    """The safety layer under the policy (docs/safety.md): ``off``, ``on`` (the lookahead
+    shield) or ``rules`` (the rule layer)."""
     uncertainty: str | None = None
     """An ensemble model's rule: ``mean`` (highest mean Q) or ``cv`` (the c_v rule with its
     fallback, docs/ensemble.md); default: the mean Q."""
@@ -160,13 +162,14 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     check_env_name(cfg.env)
     check_range(cfg.n_episodes >= 1, "n_episodes", ">= 1", cfg.n_episodes)
     check_range(cfg.seed_base >= 0, "seed_base", ">= 0 (gymnasium's seeds)", cfg.seed_base)
+    check_choice("safety", cfg.safety, MODES)
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     check_variant(scenario, cfg.variant)
     params = make_sim_params(scenario, sim, cfg.variant)
     policy = build_policy(
         cfg.policy, scenario, cfg.agent, uncertainty=cfg.uncertainty, threshold=cfg.threshold
     )
-    if cfg.safety and scenario == "crossing":
+    if cfg.safety != "off" and scenario == "crossing":
         raise UserError(
             "safety=on is not available for env=crossing: the safety layer's checks are the "
             "highway's and the overtaking case's (docs/safety.md)"
@@ -183,8 +186,8 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
             ) from None
     summary_path, episodes_path = output_paths(cfg, scenario)
     check_writable_file(summary_path, "out")
-    if cfg.safety:
-        policy = SafetyLayer(policy)
+    if cfg.safety != "off":
+        policy = SafetyLayer(policy, mode=cfg.safety)
     announce_compile()
     result = evaluate(
         policy,

@@ -24,6 +24,8 @@ from truck_lanes.sim.validation import ParamError, check_choice, check_range
 NETS = ("fcnn", "cnn")
 REPLAYS = ("uniform", "per")
 ALGOS = ("dqn", "ensemble")
+SAFETY_MODES = ("off", "rules", "on")
+"""``safety=`` of a run; the same as :data:`truck_lanes.envs.safety.MODES`."""
 
 
 def _positive(name: str, value: float, *, zero_ok: bool = False) -> None:
@@ -286,8 +288,10 @@ class RunConfig:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     seed: int = 0
     """Seed of the network initialisation, exploration and training traffic."""
-    safety: bool = False
-    """Train under the safety layer (``safety=on``: shielded learning, docs/safety.md)."""
+    safety: str = "off"
+    """Train under a safety layer (docs/safety.md): ``off``, ``on`` (the lookahead shield:
+    shielded learning) or ``rules`` (the rule layer). A stored ``false``/``true`` of a run
+    made before the modes existed reads as ``off``/``rules``."""
     resume: bool = False
     """Continue the run in the run directory from its last checkpoint and replay buffer."""
     experiment_name: str = "default"
@@ -309,13 +313,16 @@ class RunConfig:
         _positive("torch_threads", self.torch_threads)
         _positive("progress_interval_s", self.progress_interval_s)
         _positive("seed", self.seed, zero_ok=True)
+        legacy = {"False": "off", "false": "off", "True": "rules", "true": "rules"}
+        self.safety = legacy.get(str(self.safety), str(self.safety))
+        check_choice("safety", self.safety, SAFETY_MODES)
         if self.env.name == "crossing":
             if self.agent.name != "agent2":
                 raise ParamError(
                     f"agent={self.agent.name} is not allowed with env=crossing: choose agent2 "
                     "(the crossing has Agent2's longitudinal actions only)"
                 )
-            if self.safety:
+            if self.safety != "off":
                 raise ParamError(
                     "safety=on is not available for env=crossing: the safety layer's checks are "
                     "the highway's and the overtaking case's (docs/safety.md)"

@@ -361,6 +361,30 @@ class DoubleDQN(DQN):
         """Greedy actions of the online net for a (B, obs_dim) batch."""
         return self.q_values(obs).argmax(dim=1).cpu().numpy()
 
+    @th.no_grad()
+    def q_values_of(self, obs: np.ndarray) -> np.ndarray:
+        """The online net's Q-values ``(n_actions,)`` for one observation (the shield's)."""
+        return self.q_values(np.asarray(obs).reshape(1, -1))[0].cpu().numpy()
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # Under a safety layer the replay stores the executed action, so that every stored
+        # transition is one the env made (docs/safety.md, "Shielded training").
+        executed = [info.get("safety", {}).get("action") for info in infos]
+        if any(a is not None for a in executed):
+            buffer_action = np.array(buffer_action, copy=True)
+            for i, a in enumerate(executed):
+                if a is not None:
+                    buffer_action[i] = a
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
     def _sample_action(
         self,
         learning_starts: int,

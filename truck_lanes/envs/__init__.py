@@ -19,7 +19,14 @@ from truck_lanes.envs.evaluation import (
     run_episodes,
 )
 from truck_lanes.envs.policies import Policy, make_policy
-from truck_lanes.envs.safety import INTERVENTIONS, SafetyLayer, SafetyParams, SafetyWrapper
+from truck_lanes.envs.safety import (
+    INTERVENTIONS,
+    SHIELD_INTERVENTIONS,
+    LookaheadShield,
+    SafetyLayer,
+    SafetyParams,
+    SafetyWrapper,
+)
 from truck_lanes.envs.truck_env import (
     SCENARIOS,
     VARIANTS,
@@ -39,6 +46,7 @@ __all__ = [
     "INTERVENTIONS",
     "PI_HIST_EDGES",
     "SCENARIOS",
+    "SHIELD_INTERVENTIONS",
     "VARIANTS",
     "CrossingRewardParams",
     "CrossingScriptedDriver",
@@ -48,6 +56,7 @@ __all__ = [
     "GapAcceptanceDriver",
     "GapAcceptanceParams",
     "LookaheadPlanner",
+    "LookaheadShield",
     "PlannerParams",
     "Policy",
     "RewardParams",
