@@ -14,10 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from truck_lanes.agents.checkpoints import model_checkpoints
-from truck_lanes.agents.ensemble import EnsembleDQN
-from truck_lanes.agents.policy import UncertaintyPolicy
-from truck_lanes.envs.evaluation import evaluate
+from truck_lanes.agents import EnsembleDQN, UncertaintyPolicy, model_checkpoints
+from truck_lanes.envs import evaluate
 
 
 class RecordingPolicy(UncertaintyPolicy):

@@ -26,8 +26,7 @@ from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
 import truck_lanes  # noqa: F401  (registers the envs)
-from truck_lanes.agents.dqn import DoubleDQN
-from truck_lanes.agents.networks import net_policy_kwargs
+from truck_lanes.agents import DoubleDQN, net_policy_kwargs
 
 AUTHOR_BETA = 50.0
 MODEL = "results/runs/highway/agent2-cnn/seed0/final_model.zip"

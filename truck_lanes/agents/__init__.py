@@ -5,11 +5,12 @@ Layer: imports ``truck_lanes.envs`` and ``truck_lanes.sim`` at most, never Hydra
 
 from truck_lanes.agents.buffers import PaperReplayBuffer
 from truck_lanes.agents.callbacks import PaperEvalCallback, ProgressCallback
-from truck_lanes.agents.checkpoints import RunRefused
+from truck_lanes.agents.checkpoints import RunRefused, model_checkpoints
 from truck_lanes.agents.dqn import DoubleDQN
+from truck_lanes.agents.ensemble import EnsembleDQN
 from truck_lanes.agents.networks import VehicleConvExtractor, net_policy_kwargs
 from truck_lanes.agents.per import PrioritizedReplayBuffer
-from truck_lanes.agents.policy import SB3Policy, load_policy
+from truck_lanes.agents.policy import SB3Policy, UncertaintyPolicy, load_policy
 from truck_lanes.agents.run_dir import (
     ENV_SPEC_ATTR,
     EnvSpec,
@@ -20,6 +21,7 @@ from truck_lanes.agents.run_dir import (
 __all__ = [
     "ENV_SPEC_ATTR",
     "DoubleDQN",
+    "EnsembleDQN",
     "EnvSpec",
     "PaperEvalCallback",
     "PaperReplayBuffer",
@@ -27,8 +29,10 @@ __all__ = [
     "ProgressCallback",
     "RunRefused",
     "SB3Policy",
+    "UncertaintyPolicy",
     "VehicleConvExtractor",
     "load_policy",
+    "model_checkpoints",
     "net_policy_kwargs",
     "read_model_env_spec",
     "recorded_env_spec",
