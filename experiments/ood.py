@@ -2,7 +2,7 @@
 
 Run (from the repository root)::
 
-    python -m experiments.ood [--episodes 1000] [--safety off on] [--out results/ood]
+    python -m experiments.ood [--episodes 1000] [--safety off rules on] [--out results/ood]
         [--policies reference "dqn=results/runs/{env}/*-cnn/seed*/final_model.zip"]
         [--variants train standstill ...] [--keep-existing] [--render]
 
@@ -55,7 +55,7 @@ OOD_CASES = tuple(env for env in SCENARIOS if len(VARIANTS[env]) > 1)
 DEFAULT_POLICIES = ("reference", "dqn=results/runs/{env}/*-cnn/seed*/final_model.zip")
 """The reference driver and the committed grid's shipped DQN models (CNN; the FCNN models
 are not shipped)."""
-DEFAULT_SAFETY = ("off", "on")
+DEFAULT_SAFETY = ("off", "rules", "on")
 KEY = ("env", "variant", "label", "group", "seed", "safety")
 """The columns that name a row of ``<out>.csv``."""
 
@@ -135,7 +135,8 @@ def run_job(job: Job, episodes: int) -> dict[str, Any]:
             *job.extra,
         ]
         if job.pinned:
-            words.append(f"safety={job.safety}")
+            # Quoted: YAML, which from_dotlist parses, reads a bare on/off as a bool.
+            words.append(f"safety='{job.safety}'")
         cfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig), OmegaConf.from_dotlist(words))
         with contextlib.redirect_stdout(io.StringIO()):
             result = evaluate_run(cfg)  # type: ignore[arg-type]

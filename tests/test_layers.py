@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
 
 FORBIDDEN = {
     # The package root imports gymnasium to register the envs, nothing else.
@@ -66,3 +69,19 @@ def test_sim_sources_import_only_numpy_numba_and_the_standard_library() -> None:
                 assert name.split(".")[0] in allowed, f"{path.name} imports {name}"
                 if name.startswith("truck_lanes"):
                     assert name.startswith("truck_lanes.sim"), f"{path.name} imports {name}"
+
+
+def test_every_config_folder_ships_with_the_package() -> None:
+    # A plain `pip install .` installs only the packages pyproject.toml lists: a conf/ folder
+    # missing there is a config group that an installed truck_lanes cannot compose.
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    listed = set(
+        tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    conf = REPO / "conf"
+    folders = {p.parent for p in conf.rglob("*.yaml")} | {conf}
+    for folder in folders:
+        name = ".".join(["truck_lanes", "conf", *folder.relative_to(conf).parts])
+        assert name in listed, name
+        assert (folder / "__init__.py").is_file(), folder

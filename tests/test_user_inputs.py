@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hydra import compose, initialize, initialize_config_module
+from hydra import compose, initialize, initialize_config_dir
 from omegaconf import OmegaConf
 
 from tests.test_reliable_runs import REPO, TINY, cli, one_line_error
@@ -206,7 +206,7 @@ def test_every_committed_command_composes_and_validates() -> None:
     assert len(commands) >= 50 and any("env.sim=" in w for _, ws in commands for w in ws)
     # One command per shape: the seeds and run folders differ, the syntax does not.
     shapes = {tuple(re.sub(r"\d+", "N", w) for w in ws): (p, ws) for p, ws in commands}
-    with initialize_config_module("truck_lanes.conf", version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         for path, overrides in shapes.values():
             run_cfg = OmegaConf.to_object(compose("config", overrides=overrides))
             assert isinstance(run_cfg, RunConfig), path
@@ -221,7 +221,7 @@ def test_the_mapping_form_that_help_shows_works_everywhere() -> None:
     import truck_lanes.run
 
     assert "{idm: {T: 1.2}}" in fields_help(truck_lanes.evaluate.__doc__, EvaluateConfig)
-    with initialize_config_module("truck_lanes.conf", version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         for form in ("env.sim={idm: {T: 1.2}}", "env.sim.idm.T=1.2"):
             cfg = OmegaConf.to_object(compose("config", overrides=[form]))
             assert cfg.env.sim == {"idm": {"T": 1.2}}, form
