@@ -17,7 +17,13 @@ it, under ``--out``:
   same seeds;
 - ``dips.md`` / ``.csv`` and ``figures/target_update_dips.png``: when the collision-free dips
   fall relative to the target-network updates (:mod:`experiments.dips`), for both versions;
-- ``evaluations_all.csv``, ``runs.md`` and ``figures/*.png`` (paper Figs. 4-9);
+- ``table_crossing.md`` / ``.csv``: TruckCrossing-v0's agents beside its reference driver and
+  baselines (``results/crossing/baselines.csv``; :func:`experiments.tables.crossing_table`);
+  the crossing is not in the paper, so Table II, the late-training, learning-speed,
+  before/after and dips analyses leave its runs out (``runs.md`` and
+  ``evaluations_all.csv`` list them);
+- ``evaluations_all.csv``, ``runs.md`` and ``figures/*.png`` (paper Figs. 4-9, and the
+  crossing's learning curves ``figures/crossing_*.png``);
 - ``per/``: prioritized against uniform replay for Agent2-CNN (:mod:`experiments.per_comparison`),
   the PER runs from ``--per`` (default ``results/runs_per``) beside the uniform runs of the same
   seeds below the roots; runs still missing are "pending" rows;
@@ -26,8 +32,9 @@ it, under ``--out``:
   (:mod:`experiments.failure_summary`). A model whose analysis is newer than the model is not
   replayed again (``--force-analysis`` replays all, ``--no-analysis`` none).
 
-and the generated blocks of ``--docs`` (``table2``, ``late``, ``learning``, ``before_after``,
-``dips``, ``failures``, ``per``; a block the document lacks is skipped). Runs of the ``smoke``
+and the generated blocks of ``--docs`` (``table2``, ``crossing``, ``late``, ``learning``,
+``before_after``, ``dips``, ``failures``, ``per``; a block the document lacks is skipped).
+The failure analysis replays the highway and overtaking models only. Runs of the ``smoke``
 experiment are left out (``--exclude-experiment``).
 """
 
@@ -44,6 +51,8 @@ from experiments import dips as dips_mod
 from experiments import figures, per_comparison, tables
 from experiments.loading import (
     ARCHIVE_ROOT,
+    CROSSING,
+    CROSSING_BASELINES,
     DEFAULT_EXCLUDED,
     DEFAULT_ROOTS,
     PER_ROOT,
@@ -58,6 +67,7 @@ from experiments.run_dirs import check_roots
 
 DEFAULT_DOC = REPO / "docs" / "results.md"
 FIGURES = figures.FIGURES
+CROSSING_FIGURES = figures.CROSSING_FIGURES
 DIPS_FIGURE = "target_update_dips.png"
 
 
@@ -77,6 +87,8 @@ def analyse_failures(data: pd.DataFrame, out: Path, *, force: bool = False) -> P
     out.mkdir(parents=True, exist_ok=True)
     analysed = []
     for row in final_evaluations(data).itertuples(index=False):
+        if row.env == CROSSING:
+            continue  # collision_analysis classifies the highway's and overtaking's patterns
         model = shown(Path(str(row.run_dir)) / "final_model.zip")
         if not model.is_file():
             continue
@@ -105,6 +117,7 @@ def aggregate(
     force_analysis: bool = False,
     exclude_experiments: Iterable[str] = DEFAULT_EXCLUDED,
     per: Path | None = None,
+    crossing_baselines: Path | None = CROSSING_BASELINES,
 ) -> pd.DataFrame:
     """Regenerate every output from the run directories below ``roots``.
 
@@ -120,6 +133,8 @@ def aggregate(
         exclude_experiments: Experiments whose runs are left out (default: ``smoke``).
         per: The prioritized-replay runs, compared with the uniform runs below ``roots``
             (None: no comparison).
+        crossing_baselines: The crossing's reference and baselines, set beside its agents
+            (None or a missing file: the agents' rows only).
 
     Returns:
         The Table II DataFrame.
@@ -132,14 +147,31 @@ def aggregate(
     out.mkdir(parents=True, exist_ok=True)
     blocks: dict[str, str] = {}
 
-    table = tables.table2(data)
-    blocks["table2"] = tables.table2_markdown(table, data["run_dir"].nunique())
+    # The paper's analyses cover its cases; the crossing has its own table and figures.
+    grid = data[data["env"] != CROSSING]
+    table = tables.table2(grid)
+    blocks["table2"] = tables.table2_markdown(table, grid["run_dir"].nunique())
     table.to_csv(out / "table2.csv", index=False)
     (out / "table2.md").write_text(
         "# Table II: our runs beside the paper's\n\n" + blocks["table2"], encoding="utf-8"
     )
 
-    late = tables.late_training(data)
+    crossing_runs = int(data.loc[data["env"] == CROSSING, "run_dir"].nunique())
+    baselines = (
+        pd.read_csv(crossing_baselines)
+        if crossing_baselines is not None and crossing_baselines.is_file()
+        else None
+    )
+    crossing = tables.crossing_table(data, baselines)
+    blocks["crossing"] = tables.crossing_markdown(crossing, crossing_runs)
+    crossing.to_csv(out / "table_crossing.csv", index=False)
+    (out / "table_crossing.md").write_text(
+        "# TruckCrossing-v0: our runs beside the reference driver and the baselines\n\n"
+        + blocks["crossing"],
+        encoding="utf-8",
+    )
+
+    late = tables.late_training(grid)
     blocks["late"] = tables.late_training_markdown(late)
     late.to_csv(out / "late_training.csv", index=False)
     (out / "late_training.md").write_text(
@@ -147,7 +179,7 @@ def aggregate(
         encoding="utf-8",
     )
 
-    speed = tables.learning_speed(data)
+    speed = tables.learning_speed(grid)
     blocks["learning"] = tables.learning_speed_markdown(speed)
     speed.to_csv(out / "learning_speed.csv", index=False)
     (out / "learning_speed.md").write_text(
@@ -161,7 +193,7 @@ def aggregate(
         if archive is not None
         else pd.DataFrame()
     )
-    ba = tables.before_after(before, data)
+    ba = tables.before_after(before, grid)
     blocks["before_after"] = tables.before_after_markdown(ba)
     ba.to_csv(out / "before_after.csv", index=False)
     (out / "before_after.md").write_text(
@@ -172,7 +204,7 @@ def aggregate(
     versions: dict[str, Sequence[Path]] = {"0.2": roots}
     if archive is not None:
         versions = {"0.1": [archive], **versions}
-    evals = dips_mod.analyse(versions, out / "dips", figure=False)
+    evals = dips_mod.analyse(versions, out / "dips", figure=False, exclude_envs=(CROSSING,))
     blocks["dips"] = dips_mod.dips_markdown(evals)
 
     data.to_csv(out / "evaluations_all.csv", index=False)

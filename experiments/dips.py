@@ -24,7 +24,7 @@ runs it too.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +246,7 @@ def analyse(
     depth: float = DEPTH,
     start: int = START,
     figure: bool = True,
+    exclude_envs: Iterable[str] = (),
 ) -> pd.DataFrame:
     """Write ``<out>.md``, ``<out>.csv`` (every evaluation with its phase) and ``<out>.png``.
 
@@ -255,13 +256,16 @@ def analyse(
         depth: Dip depth.
         start: First step considered.
         figure: Whether to draw the figure.
+        exclude_envs: Cases whose runs are left out (e.g. ``("crossing",)``).
 
     Returns:
         The evaluations with their phase (:func:`evaluations_with_phase`).
     """
+    excluded = set(exclude_envs)
+    loaded = {version: load_evaluations(roots, required=False) for version, roots in runs.items()}
     parts = [
-        evaluations_with_phase(load_evaluations(roots, required=False), version, start, depth)
-        for version, roots in runs.items()
+        evaluations_with_phase(data[~data["env"].isin(excluded)], version, start, depth)
+        for version, data in loaded.items()
     ]
     evals = pd.concat([p for p in parts if not p.empty] or parts[:1], ignore_index=True)
     out.parent.mkdir(parents=True, exist_ok=True)

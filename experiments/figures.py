@@ -13,8 +13,9 @@ import numpy as np
 import pandas as pd
 
 from experiments.loading import (
+    CASE_VARIANTS,
+    CROSSING,
     ENV_TITLES,
-    VARIANTS,
     action_share_columns,
     cell_rows,
     curve_stats,
@@ -33,6 +34,13 @@ FIGURES = {
 }
 """The figures written under ``<out>/figures``, with what each shows (paper figure number in
 the order of the paper's source)."""
+
+CROSSING_FIGURES = {
+    "crossing_collision_free.png": "collision-free episodes during training, crossing",
+    "crossing_performance_index.png": "performance index p̃ during training, crossing",
+    "crossing_forced_braking.png": "forced-braking events per episode during training, crossing",
+}
+"""The crossing's figures (not in the paper), also written under ``<out>/figures``."""
 
 
 def pyplot() -> Any:
@@ -108,7 +116,7 @@ def save(fig: Any, path: Path) -> Path:
 
 def _plot_curves(ax: Any, data: pd.DataFrame, env: str, column: str, band: str, scale: float):
     plotted = False
-    for agent, net in VARIANTS.get(env, ()):
+    for agent, net in CASE_VARIANTS.get(env, ()):
         rows = cell_rows(data, env, agent, net)
         if rows.empty or column not in rows:
             continue
@@ -132,11 +140,11 @@ def plot_learning_curves(data: pd.DataFrame, fig_dir: Path, env: str, band: str)
     Args:
         data: The long DataFrame of :func:`experiments.loading.load_evaluations`.
         fig_dir: Folder to write the PNGs to.
-        env: ``"highway"`` or ``"overtake"``.
+        env: ``"highway"``, ``"overtake"`` or ``"crossing"``.
         band: ``"minmax"`` or ``"std"``, the shaded band around the mean over seeds.
 
     Returns:
-        The two written paths.
+        The two written paths (three for the crossing, with its forced-braking events).
     """
     plt = pyplot()
     title = ENV_TITLES.get(env, env)
@@ -154,6 +162,12 @@ def plot_learning_curves(data: pd.DataFrame, fig_dir: Path, env: str, band: str)
     ax.set_ylabel(f"performance index {pi_name}")
     ax.set_title(f"{title}: performance index")
     out.append(save(fig, fig_dir / f"{env}_performance_index.png"))
+    if env == CROSSING:
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        _plot_curves(ax, data, env, "forced_braking", band, 1.0)
+        ax.set_ylabel("forced-braking events per episode")
+        ax.set_title(f"{title}: priority cars forced to brake harder than 4 m/s²")
+        out.append(save(fig, fig_dir / f"{env}_forced_braking.png"))
     return out
 
 
@@ -249,7 +263,9 @@ def plot_action_shares(
 
 
 def make_figures(data: pd.DataFrame, fig_dir: Path, band: str = "minmax") -> list[Path]:
-    """Write every figure of :data:`FIGURES` (a figure without runs says so, so links work).
+    """Write every figure of :data:`FIGURES` and :data:`CROSSING_FIGURES`.
+
+    A figure without runs says so, so links work.
 
     Args:
         data: The long DataFrame of :func:`experiments.loading.load_evaluations`.
@@ -263,4 +279,5 @@ def make_figures(data: pd.DataFrame, fig_dir: Path, band: str = "minmax") -> lis
     paths.append(plot_pi_histograms(data, fig_dir, "highway"))
     paths.append(plot_action_shares(data, fig_dir, "highway", band))
     paths += plot_learning_curves(data, fig_dir, "overtake", band)
+    paths += plot_learning_curves(data, fig_dir, CROSSING, band)
     return paths

@@ -47,7 +47,18 @@ PAPER_TABLE2: dict[tuple[str, str, str], tuple[float, float]] = {
 }
 """Paper Table II: (collision-free fraction, p̃) per (env, agent, net)."""
 
-ENV_TITLES = {"highway": "Highway", "overtake": "Overtaking"}
+ENV_TITLES = {"highway": "Highway", "overtake": "Overtaking", "crossing": "Crossing"}
+
+CROSSING = "crossing"
+"""The TruckCrossing-v0 case, which is not in the paper: it has its own table, not a column of
+Table II."""
+CROSSING_VARIANTS: tuple[tuple[str, str], ...] = (("agent2", "cnn"),)
+"""The crossing's variants (Agent2 actions only, docs/environments.md "TruckCrossing-v0")."""
+CASE_VARIANTS: dict[str, tuple[tuple[str, str], ...]] = {**VARIANTS, CROSSING: CROSSING_VARIANTS}
+"""The variants drawn in each case's learning curves."""
+CROSSING_BASELINES = RESULTS / "crossing" / "baselines.csv"
+"""The crossing's reference driver and rule-based baselines on the 1,000 evaluation episodes
+(``experiments/crossing_baselines.py``), set beside the agents' rows."""
 
 
 class NoRunsError(FileNotFoundError):
@@ -143,7 +154,10 @@ def load_evaluations(
             f"{sorted(excluded)} are left out). Train first (docs/sweeps.md) or pass "
             "the folders holding the run directories as arguments."
         )
-    data = pd.concat([chosen[k][2] for k in sorted(chosen)], ignore_index=True)
+    # The paper's cases first: a case's own columns (the crossing's forced_braking) then come
+    # after theirs, and their columns (the action shares the figures draw) keep their order.
+    order = sorted(chosen, key=lambda k: (k[0] not in VARIANTS, k))
+    data = pd.concat([chosen[k][2] for k in order], ignore_index=True)
     metrics = [c for c in data.columns if c not in (*ID_COLUMNS, "timesteps", "run_dir")]
     data = data[[*ID_COLUMNS, "timesteps", *metrics, "run_dir"]]
     data["seed"] = data["seed"].astype(int)

@@ -14,6 +14,8 @@ from typing import Any
 import pandas as pd
 
 from experiments.loading import (
+    CROSSING,
+    CROSSING_VARIANTS,
     ENV_TITLES,
     ID_COLUMNS,
     PAPER_TABLE2,
@@ -121,8 +123,11 @@ def table2(data: pd.DataFrame) -> pd.DataFrame:
     keys = [(env, a, n) for env, variants in VARIANTS.items() for a, n in variants]
     found = set()
     if not final.empty:
+        # The crossing is no case of the paper; :func:`crossing_table` holds its runs.
         found = {
-            (str(e), str(a), str(n)) for e, a, n in final[["env", "agent", "net"]].itertuples(False)
+            (str(e), str(a), str(n))
+            for e, a, n in final[["env", "agent", "net"]].itertuples(False)
+            if e != CROSSING
         }
     rows: list[dict[str, Any]] = []
     for env, agent, net in keys + sorted(found - set(keys)):
@@ -218,6 +223,126 @@ def table2_markdown(table: pd.DataFrame, n_runs: int) -> str:
         f'Hoel, Wolff & Laine (ITSC 2018). "{NO_RUNS}" = no finished evaluation of that '
         f'variant yet; "{DASH}" = not in the paper. Built from {n_runs} run directories by '
         "`python -m experiments.aggregate`.\n"
+    )
+    return "\n".join(lines) + "\n" + note
+
+
+def crossing_table(data: pd.DataFrame, baselines: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The crossing's Table II: its agents' final evaluations beside the reference and baselines.
+
+    Args:
+        data: The long DataFrame of :func:`experiments.loading.load_evaluations` (runs of
+            other cases are ignored).
+        baselines: ``results/crossing/baselines.csv`` (columns ``policy, note,
+            collision_free_%, performance_index, forced_braking_per_episode``), or None.
+
+    Returns:
+        One row per variant of :data:`CROSSING_VARIANTS` (``n_seeds = 0`` and NaN without runs;
+        other crossing variants with runs are appended), then one per baseline policy.
+        Columns ``kind`` (``"agent"`` or ``"baseline"``), ``variant``, ``note``, ``n_seeds``,
+        ``seeds``, ``steps_min``, ``steps_max``, ``collision_free_mean/_std`` (fractions),
+        ``performance_index_mean/_std`` (p̃ against the crossing's reference driver) and
+        ``forced_braking_mean/_std`` [events per episode] (NaN when the runs did not record
+        it). The std is the sample std over seeds of each seed's final evaluation.
+    """
+    final = final_evaluations(data)
+    if not final.empty:
+        final = final[final["env"] == CROSSING]
+    keys = list(CROSSING_VARIANTS)
+    if not final.empty:
+        found = {(str(a), str(n)) for a, n in final[["agent", "net"]].itertuples(False)}
+        keys += sorted(found - set(keys))
+    rows: list[dict[str, Any]] = []
+    for agent, net in keys:
+        cell = cell_rows(final, CROSSING, agent, net)
+        stats: dict[str, Any] = {}
+        for col in ("collision_free", "performance_index", "forced_braking"):
+            has = len(cell) and col in cell
+            mean, std = _mean_std(cell[col]) if has else (math.nan, math.nan)
+            stats[f"{col}_mean"], stats[f"{col}_std"] = mean, std
+        rows.append(
+            {
+                "kind": "agent",
+                "variant": variant_label(agent, net),
+                "note": "",
+                "n_seeds": len(cell),
+                "seeds": " ".join(str(s) for s in sorted(cell["seed"])) if len(cell) else "",
+                "steps_min": int(cell["timesteps"].min()) if len(cell) else pd.NA,
+                "steps_max": int(cell["timesteps"].max()) if len(cell) else pd.NA,
+                **stats,
+            }
+        )
+    if baselines is not None:
+        for row in baselines.to_dict("records"):
+            rows.append(
+                {
+                    "kind": "baseline",
+                    "variant": str(row["policy"]),
+                    "note": str(row.get("note", "")),
+                    "n_seeds": pd.NA,
+                    "seeds": "",
+                    "steps_min": pd.NA,
+                    "steps_max": pd.NA,
+                    "collision_free_mean": float(row["collision_free_%"]) / 100.0,
+                    "collision_free_std": math.nan,
+                    "performance_index_mean": float(row["performance_index"]),
+                    "performance_index_std": math.nan,
+                    "forced_braking_mean": float(row.get("forced_braking_per_episode", math.nan)),
+                    "forced_braking_std": math.nan,
+                }
+            )
+    table = pd.DataFrame(rows)
+    for col in ("n_seeds", "steps_min", "steps_max"):
+        table[col] = table[col].astype("Int64")
+    return table
+
+
+def crossing_markdown(table: pd.DataFrame, n_runs: int) -> str:
+    """Render :func:`crossing_table`: the agents' rows, then the reference and the baselines.
+
+    Args:
+        table: The output of :func:`crossing_table`.
+        n_runs: Number of crossing run directories behind the agents' rows, quoted in the note.
+
+    Returns:
+        Markdown text (a table and a note on how the cells were computed).
+    """
+    head = ["Policy", "collision-free", "p̃", "forced braking / episode", "n", "steps", "note"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in table.to_dict("records"):
+        if r["kind"] == "agent" and int(r["n_seeds"]) == 0:
+            cells = [f"{r['variant']} (ours)", NO_RUNS, NO_RUNS, NO_RUNS, "0", DASH, ""]
+        elif r["kind"] == "agent":
+            cells = [
+                f"{r['variant']} (ours)",
+                _fmt_mean_std(r["collision_free_mean"], r["collision_free_std"], 100, 1, " %"),
+                _fmt_mean_std(r["performance_index_mean"], r["performance_index_std"], 1, 3),
+                _fmt_mean_std(r["forced_braking_mean"], r["forced_braking_std"], 1, 3),
+                str(int(r["n_seeds"])),
+                _fmt_steps(r["steps_min"], r["steps_max"]),
+                f"seeds {r['seeds']}",
+            ]
+        else:
+            cells = [
+                str(r["variant"]),
+                _pct(r["collision_free_mean"]),
+                f"{r['performance_index_mean']:.3f}",
+                _fmt_paper(r["forced_braking_mean"], 1, 3),
+                DASH,
+                DASH,
+                str(r["note"]),
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (
+        "\nOurs: mean ± sample standard deviation over seeds of each seed's final evaluation "
+        "on the 1,000 evaluation episodes; n = number of seeds; steps = the min–max final "
+        "training step of those seeds. p̃ is against the crossing's reference driver (the HCM "
+        "heavy-vehicle critical gap of 7.5 s, p̃ = 1 by definition); forced braking = "
+        "decisions in which a priority car braked harder than 4 m/s² because of the truck, "
+        'per episode (docs/environments.md, "TruckCrossing-v0"). The reference and the '
+        "baselines below the agents are results/crossing/baselines.csv, on the same "
+        f'evaluation episodes. "{NO_RUNS}" = no finished evaluation of that variant yet. '
+        f"Built from {n_runs} crossing run directories by `python -m experiments.aggregate`.\n"
     )
     return "\n".join(lines) + "\n" + note
 

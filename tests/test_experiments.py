@@ -293,6 +293,7 @@ def test_cli_regenerates_everything_and_embeds_the_table(runs_root: Path, tmp_pa
     assert proc.returncode == 0, proc.stderr
     assert {p.name for p in (out / "figures").iterdir()} == {
         *aggregate.FIGURES,
+        *aggregate.CROSSING_FIGURES,
         aggregate.DIPS_FIGURE,
     }
     for name in ("before_after.md", "dips.md", "late_training.md", "runs.md"):
@@ -907,3 +908,87 @@ def test_collision_analysis_replays_the_archived_failures() -> None:
         assert list(ours[col]) == list(committed[col]), col
     np.testing.assert_allclose(ours["time_s"], committed["time_s"])
     np.testing.assert_allclose(ours["ego_speed"], committed["ego_speed"])
+
+
+def write_crossing_run(run_dir: Path, seed: int, final_cf: float, final_fb: float) -> Path:
+    """A synthetic TruckCrossing-v0 run of Agent2-CNN with a forced_braking column."""
+    write_run(
+        run_dir,
+        env="crossing",
+        agent="agent2",
+        net="cnn",
+        seed=seed,
+        steps=[50_000, 100_000],
+        collision_free=[0.5, final_cf],
+        performance_index=[0.4, 0.8 + 0.1 * seed],
+        experiment="crossing",
+    )
+    csv = run_dir / "evaluations.csv"
+    frame = pd.read_csv(csv)
+    frame.insert(len(frame.columns) - 1, "forced_braking", [2.0, final_fb])
+    frame.to_csv(csv, index=False)
+    (run_dir / "final_model.zip").write_bytes(b"final")
+    return run_dir
+
+
+CROSSING_BASELINES_CSV = (
+    "policy,note,collision_free_%,collisions,performance_index,forced_braking_per_episode\n"
+    "reference,reference: critical gap 7.5 s,100.0,0,1.0,0.002\n"
+    "gap-4.5s,critical gap varied,99.1,9,1.138,0.441\n"
+)
+
+
+def test_crossing_block_beside_its_reference_and_out_of_table2(
+    runs_root: Path, tmp_path: Path
+) -> None:
+    baselines = tmp_path / "baselines.csv"
+    baselines.write_text(CROSSING_BASELINES_CSV)
+    without = tmp_path / "without"
+    aggregate.aggregate(
+        [runs_root], without, figures_on=False, archive=None, crossing_baselines=baselines
+    )
+    crossing = runs_root / "crossing" / "crossing" / "agent2-cnn"
+    write_crossing_run(crossing / "seed0", 0, 0.90, 0.5)
+    write_crossing_run(crossing / "seed1", 1, 0.96, 0.1)
+    out = tmp_path / "with"
+    doc = tmp_path / "doc.md"
+    begin, end = tables.block_markers("crossing")
+    doc.write_text(f"# Results\n\n{begin}\nold\n{end}\n")
+    aggregate.aggregate(
+        [runs_root], out, archive=None, docs=doc, crossing_baselines=baselines, band="std"
+    )
+    # The paper's analyses are those of the grid alone.
+    for name in ("table2.md", "table2.csv", "late_training.md", "learning_speed.md", "dips.md"):
+        assert (out / name).read_text() == (without / name).read_text(), name
+    table = pd.read_csv(out / "table_crossing.csv")
+    assert list(table["variant"]) == ["Agent2-CNN", "reference", "gap-4.5s"]
+    agent = table.iloc[0]
+    assert agent["n_seeds"] == 2
+    assert agent["steps_max"] == 100_000
+    assert agent["collision_free_mean"] == pytest.approx(0.93)
+    assert agent["collision_free_std"] == pytest.approx(np.std([0.90, 0.96], ddof=1))
+    assert agent["performance_index_mean"] == pytest.approx(0.85)
+    assert agent["forced_braking_mean"] == pytest.approx(0.3)
+    assert table.iloc[2]["collision_free_mean"] == pytest.approx(0.991)
+    text = doc.read_text()
+    assert "old" not in text
+    row = "| Agent2-CNN (ours) | 93.0 ± 4.2 % | 0.850 ± 0.071 | 0.300 ± 0.283 | 2 | 100k |"
+    assert row in text
+    assert "| reference | 100.0 % | 1.000 | 0.002 | – | – | reference: critical gap 7.5 s |" in text
+    for name in aggregate.CROSSING_FIGURES:
+        assert (out / "figures" / name).read_bytes()[:8] == PNG_MAGIC
+    assert "| crossing | Agent2-CNN | 1 |" in (out / "runs.md").read_text()
+    # Without crossing runs its variant says so.
+    empty = pd.read_csv(without / "table_crossing.csv")
+    assert empty.iloc[0]["n_seeds"] == 0
+    assert "| Agent2-CNN (ours) | no runs yet |" in (without / "table_crossing.md").read_text()
+
+
+def test_collect_crossing_run_keeps_forced_braking_and_the_cnn_model(tmp_path: Path) -> None:
+    run = write_crossing_run(tmp_path / "xrun" / "seed0", 0, 0.9, 0.5)
+    dest = collect_run.collect_run(run, tmp_path / "runs")
+    assert dest == tmp_path / "runs" / "crossing" / "agent2-cnn" / "seed0"
+    assert "forced_braking" in pd.read_csv(dest / "evaluations.csv").columns
+    assert (dest / "final_model.zip").read_bytes() == b"final"
+    assert not (dest / "replay_buffer.pkl").exists()
+    assert "env=crossing agent=agent2 net=cnn seed=0" in (dest / "COMMAND.txt").read_text()
