@@ -1,0 +1,4 @@
+- env=crossing
+- agent=agent2
+- net=cnn
+- seed=4
