@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -11,11 +10,11 @@ import numpy as np
 from gymnasium import spaces
 
 from truck_lanes.envs.actions import ACTION_NAMES, action_index, decide
-from truck_lanes.envs.truck_env import TruckEnv
+from truck_lanes.envs.truck_env import TruckEnv, reward_from_overrides
 from truck_lanes.sim import SimParams
 from truck_lanes.sim.crossing import CrossingSim, crossing_obs_bounds
 from truck_lanes.sim.params import check_types
-from truck_lanes.sim.validation import ParamError, ParamTypeError, check_range
+from truck_lanes.sim.validation import ParamError, check_range
 
 CROSSING_ACTIONS = ACTION_NAMES["agent2"][:4]
 """Agent2's longitudinal actions, the crossing's action space: keep, −2, −9, +2 m/s²."""
@@ -48,22 +47,7 @@ class CrossingRewardParams:
         Raises:
             ParamError: an unknown field, a value out of range, or no mapping.
         """
-        if reward is None:
-            return cls()
-        if isinstance(reward, cls):
-            return reward
-        if not isinstance(reward, Mapping):
-            raise ParamTypeError(
-                f"reward={reward!r} must be a CrossingRewardParams or a mapping of its "
-                "fields, e.g. {forced_braking: -10}"
-            )
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(reward) - set(names))
-        if unknown:
-            raise ParamError(
-                f"unknown field reward.{unknown[0]!r}; allowed fields: {', '.join(names)}"
-            )
-        return cls(**reward)
+        return reward_from_overrides(cls, reward, "{forced_braking: -10}")
 
 
 class TruckCrossingEnv(TruckEnv):

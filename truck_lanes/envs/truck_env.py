@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +24,8 @@ from truck_lanes.sim.params import (
     variant_names,
 )
 from truck_lanes.sim.validation import ParamError, ParamTypeError, check_choice, check_range
+
+_R = TypeVar("_R")
 
 SCENARIOS = SCENARIO_KINDS
 """The scenarios of the envs, the simulator's scenario kinds: ``"highway"``, ``"overtake"``,
@@ -69,22 +71,30 @@ class RewardParams:
         Raises:
             ParamError: an unknown field, a value out of range, or no mapping.
         """
-        if reward is None:
-            return cls()
-        if isinstance(reward, cls):
-            return reward
-        if not isinstance(reward, Mapping):
-            raise ParamTypeError(
-                f"reward={reward!r} must be a RewardParams or a mapping of its fields, "
-                "e.g. {collision: -10}"
-            )
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(reward) - set(names))
-        if unknown:
-            raise ParamError(
-                f"unknown field reward.{unknown[0]!r}; allowed fields: {', '.join(names)}"
-            )
-        return cls(**reward)
+        return reward_from_overrides(cls, reward, "{collision: -10}")
+
+
+def reward_from_overrides(cls: type[_R], reward: Any, example: str) -> _R:
+    """``reward`` itself, ``cls()`` (None), or ``cls`` with a mapping's fields.
+
+    The one parser of ``reward=`` for every env's reward dataclass.
+
+    Raises:
+        ParamError: an unknown field, a value out of range, or no mapping.
+    """
+    if reward is None:
+        return cls()
+    if isinstance(reward, cls):
+        return reward
+    if not isinstance(reward, Mapping):
+        raise ParamTypeError(
+            f"reward={reward!r} must be a {cls.__name__} or a mapping of its fields, e.g. {example}"
+        )
+    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    unknown = sorted(set(reward) - set(names))
+    if unknown:
+        raise ParamError(f"unknown field reward.{unknown[0]!r}; allowed fields: {', '.join(names)}")
+    return cls(**reward)
 
 
 def make_sim_params(
