@@ -11,6 +11,7 @@ import pytest
 import torch as th
 import yaml
 
+from experiments.check_archive import DEFAULT_TOLERANCE, verdict
 from experiments.stamp_env_spec import rewrite_data, stamp, stamp_all
 from truck_lanes.agents.policy import load_policy
 from truck_lanes.agents.run_dir import ENV_SPEC_ATTR, EnvSpec, read_model_env_spec
@@ -35,7 +36,7 @@ def test_an_archived_model_evaluates_to_its_committed_final_row(run: str) -> Non
     # Bit for bit on the kind of CPU that trained and evaluated the archive; on another (AVX2
     # against AVX-512) the network's float rounding differs and can flip a near-tie decision.
     same_cpu = th.backends.cpu.get_cpu_capability() == ARCHIVE_CPU_CAPABILITY
-    tolerance = 1e-12 if same_cpu else 1e-4
+    tolerance = 1e-12 if same_cpu else DEFAULT_TOLERANCE
     assert result.performance_index == pytest.approx(last["performance_index"], abs=tolerance)
 
 
@@ -62,3 +63,19 @@ def test_stamping_rewrites_only_the_data_member(tmp_path: Path) -> None:
     stamp(model, EnvSpec("TruckHighway-v0", "highway", "agent2"))
     (line,) = stamp_all([tmp_path])
     assert line.startswith("DIFFERS") and read_model_env_spec(model).scenario == "highway"
+
+
+@pytest.mark.parametrize(
+    ("evaluated", "expected"),
+    [
+        ((0.95, 1.1463), "ok"),
+        ((0.95, 1.1463 + 3e-6), "~ok"),
+        ((0.95, 1.1463 + 3e-4), "DIFF"),
+        ((0.96, 1.1463), "DIFF"),
+    ],
+)
+def test_check_archive_tells_exact_close_and_different(
+    evaluated: tuple[float, float], expected: str
+) -> None:
+    """A sixth-decimal p̃ difference across CPUs passes; another share or a larger gap does not."""
+    assert verdict((0.95, 1.1463), evaluated, DEFAULT_TOLERANCE) == expected
