@@ -112,14 +112,15 @@ def load_evaluations(
                 continue
             if info.experiment in excluded:
                 continue
-            # The key has no replay or safety: a PER or shielded run would pass for a grid seed.
-            # ``safety`` is "off"/"rules"/"on", or False/True in runs made before the modes.
+            # The key has no replay, safety or algo: a PER, shielded or ensemble run would pass
+            # for a grid seed. ``safety`` is "off"/"rules"/"on", or False/True in runs made
+            # before the modes.
             safety = info.record.get("safety")
-            if info.replay != "uniform" or safety not in (None, False, "off"):
+            if info.replay != "uniform" or safety not in (None, False, "off") or info.algo != "dqn":
                 warnings.warn(
                     f"skipping {run_dir}: not a grid run (replay {info.replay!r}, safety "
-                    f"{safety!r}); PER runs are compared by "
-                    "experiments.per_comparison",
+                    f"{safety!r}, algo {info.algo!r}); PER runs are compared by "
+                    "experiments.per_comparison, ensemble runs by experiments.ensemble_report",
                     stacklevel=2,
                 )
                 continue

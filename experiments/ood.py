@@ -29,13 +29,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import glob
 import io
 import shlex
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,16 +110,21 @@ def expand(entry: str, env: str, safety: list[str]) -> Iterator[Job]:
             yield Job(env, "", label, group, seed, mode, path, extra)
 
 
-def jobs(policies: list[str], safety: list[str], variants: list[str] | None) -> list[Job]:
+def jobs(
+    policies: list[str],
+    safety: list[str],
+    variants: list[str] | None,
+    cases: tuple[str, ...] = OOD_CASES,
+) -> list[Job]:
     """Every evaluation to run, case by case and variant by variant."""
     out = []
-    for env in OOD_CASES:
+    for env in cases:
         for variant in VARIANTS[env]:
             if variants is not None and variant not in variants:
                 continue
             for entry in policies:
                 for job in expand(entry, env, safety):
-                    out.append(Job(**{**job.__dict__, "variant": variant}))
+                    out.append(dataclasses.replace(job, variant=variant))
     return out
 
 
@@ -140,6 +146,8 @@ def run_job(job: Job, episodes: int) -> dict[str, Any]:
         cfg = OmegaConf.merge(OmegaConf.structured(EvaluateConfig), OmegaConf.from_dotlist(words))
         with contextlib.redirect_stdout(io.StringIO()):
             result = evaluate_run(cfg)  # type: ignore[arg-type]
+        # An ensemble's rule writes its fallbacks and c_v per episode beside the summary.
+        per_episode = pd.read_csv(Path(tmp) / "eval_episodes.csv")
     ep = result.episodes
     d_max = make_sim_params(job.env, None, job.variant).scenario.d_max
     row: dict[str, Any] = {
@@ -159,10 +167,82 @@ def run_job(job: Job, episodes: int) -> dict[str, Any]:
         "interventions": float(sum(result.interventions.values())),
         "wall_time": result.wall_time,
     }
+    if "fallbacks" in per_episode.columns:
+        fallbacks = per_episode["fallbacks"].to_numpy()
+        max_cv = per_episode["max_cv"].to_numpy(dtype=float)
+        row["fallbacks_per_episode"] = float(np.mean(fallbacks))
+        row["episodes_with_fallback"] = float(np.mean(fallbacks > 0))
+        row["max_cv"] = float(np.max(max_cv))
+        row["median_episode_max_cv"] = float(np.median(max_cv))
     return row
 
 
-def _pm(values: pd.Series, scale: float = 1.0, digits: int = 1) -> str:
+def read_rows(csv_path: Path) -> list[dict[str, Any]]:
+    """The rows of a results CSV written by :func:`run_jobs` (none if it does not exist)."""
+    if not csv_path.exists():
+        return []
+    frame = pd.read_csv(csv_path, dtype={"seed": str}, keep_default_na=False)
+    return frame.to_dict("records")  # type: ignore[return-value]
+
+
+def missing(todo: list[Job], rows: list[dict[str, Any]]) -> list[Job]:
+    """The jobs of ``todo`` that no row of ``rows`` holds (by :data:`KEY`)."""
+    done = {tuple(str(r[k]) for k in KEY) for r in rows}
+    return [j for j in todo if j.key() not in done]
+
+
+def run_jobs(
+    todo: list[Job],
+    episodes: int,
+    csv_path: Path,
+    rows: list[dict[str, Any]] | None = None,
+    what: str = "",
+    runner: Callable[[Job, int], dict[str, Any]] = run_job,
+) -> list[dict[str, Any]]:
+    """Evaluate ``todo`` one by one, after ``rows``; write all rows after each evaluation.
+
+    Prints a progress line per job to stderr: what it evaluated, jobs done / total, the
+    result and the elapsed time. Writing after every row lets an interrupted run resume with
+    ``--keep-existing``.
+
+    Args:
+        todo: the jobs to evaluate.
+        episodes: evaluation episodes per job.
+        csv_path: the CSV that gets ``rows`` and the new rows.
+        rows: rows kept from before, written first.
+        what: a prefix of the progress lines.
+        runner: evaluates one job into its row; :func:`run_job` (the evaluate command).
+
+    Returns:
+        ``rows`` and the new rows.
+    """
+    rows = list(rows or [])
+    t0 = time.perf_counter()
+    prefix = f"{what} " if what else ""
+    for i, job in enumerate(todo, 1):
+        row = runner(job, episodes)
+        rows.append(row)
+        fallback = (
+            f", fallbacks/ep. {float(row['fallbacks_per_episode']):.2f}"
+            if "fallbacks_per_episode" in row
+            else ""
+        )
+        print(
+            f"{prefix}[{i}/{len(todo)}] {job.env}/{job.variant} {job.label} {job.group} "
+            f"{job.seed} safety={row['safety']} {' '.join(job.extra)}".rstrip()
+            + f": collision-free {100 * float(row['collision_free']):.1f} %"
+            f", p̃ {float(row['performance_index']):.3f}{fallback}"
+            f" ({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+        csv_path.parent.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame(rows).to_csv(csv_path, index=False)
+    return rows
+
+
+def mean_sd(values: pd.Series, scale: float = 1.0, digits: int = 1) -> str:
+    """``mean ± sd`` of ``values`` (sd over them, ddof 1), or the one value, as text."""
     v = values.to_numpy(dtype=float) * scale
     if len(v) == 1:
         return f"{v[0]:.{digits}f}"
@@ -208,15 +288,17 @@ def render_md(frame: pd.DataFrame, command: str, wall: float | None) -> str:
                         "policy": label if label == group else f"{label} {group}",
                         "safety": safety,
                         "seeds": len(g),
-                        "collision-free %": _pm(g["collision_free"], 100.0),
+                        "collision-free %": mean_sd(g["collision_free"], 100.0),
                         "worst seed %": f"{100 * g['collision_free'].min():.1f}",
                         "collisions": int(g["collisions"].sum()),
                         "off road": int(g["off_road"].sum()),
-                        "p̃": _pm(g["performance_index"], digits=3),
-                        "reached d_max %": _pm(g["reached_d_max"], 100.0),
-                        "mean speed m/s": _pm(g["mean_speed"], digits=2),
-                        "near coll./ep.": _pm(g["near_collisions"], digits=3),
-                        "interv./ep.": _pm(g["interventions"], digits=2) if safety != "off" else "",
+                        "p̃": mean_sd(g["performance_index"], digits=3),
+                        "reached d_max %": mean_sd(g["reached_d_max"], 100.0),
+                        "mean speed m/s": mean_sd(g["mean_speed"], digits=2),
+                        "near coll./ep.": mean_sd(g["near_collisions"], digits=3),
+                        "interv./ep.": mean_sd(g["interventions"], digits=2)
+                        if safety != "off"
+                        else "",
                     }
                 )
             lines += [pd.DataFrame(table).to_markdown(index=False), ""]
@@ -247,25 +329,9 @@ def main() -> None:
         print(f"wrote {md_path}")
         return
     todo = jobs(args.policies, args.safety, args.variants)
-    rows: list[dict[str, Any]] = []
-    if args.keep_existing and csv_path.exists():
-        old = pd.read_csv(csv_path, dtype={"seed": str}, keep_default_na=False)
-        rows = old.to_dict("records")
-        done = {tuple(str(r[k]) for k in KEY) for r in rows}
-        todo = [j for j in todo if j.key() not in done]
-    t0 = time.perf_counter()
-    for i, job in enumerate(todo, 1):
-        row = run_job(job, args.episodes)
-        rows.append(row)
-        print(
-            f"[{i}/{len(todo)}] {job.env}/{job.variant} {job.label} {job.group} {job.seed} "
-            f"safety={row['safety']}: collision-free {100 * float(row['collision_free']):.1f} %"
-            f", p̃ {float(row['performance_index']):.3f} ({time.perf_counter() - t0:.0f} s)",
-            file=sys.stderr,
-            flush=True,
-        )
-        # Written after every row, so that an interrupted run resumes with --keep-existing.
-        pd.DataFrame(rows).to_csv(csv_path, index=False)
+    rows = read_rows(csv_path) if args.keep_existing else []
+    todo = missing(todo, rows)
+    rows = run_jobs(todo, args.episodes, csv_path, rows)
     frame = pd.DataFrame(rows)
     frame.to_csv(csv_path, index=False)
     wall = float(np.sum(frame["wall_time"].astype(float)))

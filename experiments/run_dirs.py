@@ -44,7 +44,8 @@ ENVS = ("highway", "overtake", "crossing")
 """Canonical scenario names, as in ``conf/env/<name>.yaml``."""
 
 _SEED_DIR = re.compile(r"^seed[_=-]?(\d+)$")
-_VARIANT_DIR = re.compile(r"^(agent\d+)[-_](\w+)$")
+# ``<agent>-<net>``; a run folder of ``algo=ensemble`` adds ``-ensemble`` (conf/algo).
+_VARIANT_DIR = re.compile(r"^(agent\d+)[-_]([a-z0-9]+)(?:[-_](ensemble))?$")
 _SKIP_PARTS = frozenset({".submitit", ".hydra", "tb", "__pycache__"})
 
 
@@ -64,6 +65,9 @@ class RunInfo:
         synthesized: Whether ``record`` was synthesized (no ``run.json`` in the folder).
         replay: ``"uniform"`` (the paper's replay, also every run from before the ``replay``
             group) or ``"per"``; from ``run.json``, else from ``.hydra/config.yaml``.
+        algo: ``"dqn"`` (Double DQN, also every run from before the ``algo`` group) or
+            ``"ensemble"`` (docs/ensemble.md); from ``run.json``, else from
+            ``.hydra/config.yaml``, else from a ``-ensemble`` run folder.
     """
 
     path: Path
@@ -75,6 +79,7 @@ class RunInfo:
     record: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     synthesized: bool = True
     replay: str = "uniform"
+    algo: str = "dqn"
 
     @property
     def status(self) -> str | None:
@@ -199,6 +204,9 @@ def _from_config_yaml(run_dir: Path) -> dict[str, Any]:
     replay = _name_of(data.get("replay"))
     if replay is not None:
         out["replay"] = replay
+    algo = _name_of(data.get("algo"))
+    if algo is not None:
+        out["algo"] = algo
     return out
 
 
@@ -209,6 +217,8 @@ def _from_dir_names(run_dir: Path) -> dict[str, Any]:
         out["seed"] = int(m.group(1))
     if len(parts) >= 2 and (m := _VARIANT_DIR.match(parts[-2])):
         out["agent"], out["net"] = m.group(1), m.group(2)
+        if m.group(3):
+            out["algo"] = m.group(3)
     if len(parts) >= 3:
         env = _normalise_env(parts[-3])
         if env in ENVS:
@@ -313,8 +323,9 @@ def synthesize_run_json(run_dir: Path) -> dict[str, Any]:
     }
     if info.get("experiment") is not None:
         record["experiment_name"] = info["experiment"]
-    # Runs from before the replay group had the paper's uniform replay.
+    # Runs from before the replay group had the paper's uniform replay, and Double DQN.
     record["replay"] = info.get("replay", "uniform")
+    record["algo"] = info.get("algo", "dqn")
     return record
 
 
@@ -350,10 +361,12 @@ def read_run_info(run_dir: Path) -> RunInfo:
         record = synthesize_run_json(run_dir)
     experiment = record.get("experiment_name")
     replay = record.get("replay")
-    if not synthesized and (experiment is None or replay is None):
-        from_config = _from_config_yaml(run_dir)
+    algo = record.get("algo")
+    if not synthesized and (experiment is None or replay is None or algo is None):
+        from_config = {**_from_dir_names(run_dir), **_from_config_yaml(run_dir)}
         experiment = experiment if experiment is not None else from_config.get("experiment")
         replay = replay if replay is not None else from_config.get("replay")
+        algo = algo if algo is not None else from_config.get("algo")
     return RunInfo(
         path=run_dir,
         env=_normalise_env(str(record["scenario"])),
@@ -364,4 +377,5 @@ def read_run_info(run_dir: Path) -> RunInfo:
         record=record,
         synthesized=synthesized,
         replay=str(replay) if replay is not None else "uniform",
+        algo=str(algo) if algo is not None else "dqn",
     )
