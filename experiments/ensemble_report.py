@@ -340,11 +340,20 @@ def standstill_trace(path: Path, threshold: float, search: int = SEARCH_EPISODES
 
 
 def numeric(frame: pd.DataFrame) -> pd.DataFrame:
-    """``frame`` with its figure columns as numbers (the CSV is read as text where empty)."""
+    """``frame`` with its figure columns as numbers (the CSV is read as text where empty).
+
+    A frame of pending rows only gets the columns the report reads, empty.
+    """
     out = frame.copy()
+    for col in (*ood.KEY, "policy", "extra", "n_episodes", "collision_free", "performance_index"):
+        if col not in out.columns:
+            out[col] = math.nan
     for col in out.columns:
         if col not in (*ood.KEY, "policy", "extra", "agent", "status", "source"):
             out[col] = pd.to_numeric(out[col], errors="coerce")
+    for col in ("n_episodes", "collisions", "off_road", "decisions"):
+        if col in out.columns:  # counts, empty in the pending rows
+            out[col] = out[col].round().astype("Int64")
     if "status" not in out.columns:
         out["status"] = "done"
     out["status"] = out["status"].replace("", "done").fillna("done")
@@ -873,11 +882,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         todo = ood.missing(dist_jobs, rows)
         print(f"c_v of the decisions: {len(todo)} evaluations to run", file=sys.stderr)
         rows = ood.run_jobs(todo, cv_episodes, csv_path, rows, what="c_v", runner=cv_dist_row)
-    frame = (
-        numeric(pd.DataFrame(rows))
-        if rows
-        else numeric(pd.DataFrame(columns=[*ood.KEY, "status", "n_episodes"]))
-    )
+    frame = numeric(pd.DataFrame(rows, columns=None if rows else list(ood.KEY)))
     thresholds = sorted(args.thresholds) if args.thresholds else sweep_thresholds(frame)
     if thresholds and not any(math.isclose(t, args.threshold) for t in thresholds):
         thresholds = sorted([*thresholds, args.threshold])
@@ -895,11 +900,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     wanted = {j.key() for j in (*main_jobs, *dist_jobs, *sweep)}
     rows = [r for r in rows if tuple(str(r[k]) for k in ood.KEY) in wanted]
     rows += pending_rows(ensembles, args.threshold)
-    frame = (
-        numeric(pd.DataFrame(rows))
-        if rows
-        else numeric(pd.DataFrame(columns=[*ood.KEY, "status", "n_episodes"]))
-    )
+    frame = numeric(pd.DataFrame(rows, columns=None if rows else list(ood.KEY)))
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(csv_path, index=False)
 
