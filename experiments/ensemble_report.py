@@ -126,15 +126,15 @@ def policy_jobs(
                     out.append(
                         ood.Job(env, variant, "dqn", GROUP, path.parent.name, mode, str(path), ())
                     )
-            for seed, path in ensembles.get(env, {}).items():
-                if path is None:
+            for seed, model in ensembles.get(env, {}).items():
+                if model is None:
                     continue
                 for label, extra in (
                     ("mean", ("uncertainty=mean",)),
                     (cv_label(threshold), ("uncertainty=cv", f"threshold={threshold:g}")),
                 ):
                     out.append(
-                        ood.Job(env, variant, label, GROUP, f"seed{seed}", "off", str(path), extra)
+                        ood.Job(env, variant, label, GROUP, f"seed{seed}", "off", str(model), extra)
                     )
     return out
 
@@ -202,7 +202,7 @@ def reuse_ood_rows(ood_csv: Path, todo: list[ood.Job], episodes: int) -> list[di
     out = []
     for row in ood.read_rows(Path(ood_csv)):
         key = tuple(str(row[k]) for k in ood.KEY)
-        job = wanted.get(key)  # type: ignore[arg-type]
+        job = wanted.get(key)
         if job is None or int(row["n_episodes"]) != episodes or str(row["policy"]) != job.policy:
             continue
         out.append({**row, "source": str(ood_csv)})

@@ -182,7 +182,7 @@ def read_rows(csv_path: Path) -> list[dict[str, Any]]:
     if not csv_path.exists():
         return []
     frame = pd.read_csv(csv_path, dtype={"seed": str}, keep_default_na=False)
-    return frame.to_dict("records")  # type: ignore[return-value]
+    return frame.to_dict("records")
 
 
 def missing(todo: list[Job], rows: list[dict[str, Any]]) -> list[Job]:

@@ -162,12 +162,23 @@ def test_the_report_evaluates_what_exists_and_a_rerun_only_what_is_missing(
     tiny_ensemble: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "ensemble"
-    none = str(tmp_path / "none")
-    args = ["--episodes", "3", "--runs", str(tiny_ensemble), "--dqn", none, "--ood", none,
-            "--out", str(out), "--thresholds", "0.02", "1e9"]  # fmt: skip
+    # A DQN model whose rows experiments.ood has made already: reused, never loaded.
+    dqn = tmp_path / "dqn" / "highway" / er.GROUP / "seed3" / "final_model.zip"
+    dqn.parent.mkdir(parents=True)
+    dqn.write_bytes(b"")
+    ood_rows = [
+        _row("highway", v, "dqn", 3, 1.0, 1.0, safety=m, policy=str(dqn), n_episodes=3)
+        for v in ("train", "standstill", "fast_cars")
+        for m in er.DQN_SAFETY
+    ]
+    ood_csv = tmp_path / "ood.csv"
+    pd.DataFrame(ood_rows).drop(columns="status").to_csv(ood_csv, index=False)
+    args = ["--episodes", "3", "--runs", str(tiny_ensemble), "--dqn", str(tmp_path / "dqn"),
+            "--ood", str(ood_csv), "--out", str(out), "--thresholds", "0.02", "1e9"]  # fmt: skip
     er.main(args)
     err = capsys.readouterr().err
-    # Progress: what, rows done / total, elapsed.
+    # Progress: what, rows done / total, elapsed; the DQN rows are not evaluated.
+    assert "policies: 6 evaluations to run" in err
     assert "policies [6/6] highway/fast_cars cv agent2-cnn seed0" in err and " s)" in err
     frame = pd.read_csv(out.with_suffix(".csv"), keep_default_na=False)
     done = frame[frame["status"] == "done"]
@@ -183,6 +194,9 @@ def test_the_report_evaluates_what_exists_and_a_rerun_only_what_is_missing(
     assert (out / "threshold_highway.png").is_file() and (out / "cv_standstill.png").is_file()
     md = out.with_suffix(".md").read_text()
     assert "**Pending: 5 of 6 runs**" in md and "![highway](ensemble/threshold_highway.png)" in md
+    assert f"9 DQN rows are reused from `{ood_csv}`" in md
+    ours = done[done["label"] != "dqn"]
+    assert set(ours["policy"]) == {str(tiny_ensemble / "highway/agent2-cnn/seed0/final_model.zip")}
     # Kept rows are not evaluated again.
     er.main([*args, "--keep-existing"])
     err = capsys.readouterr().err
