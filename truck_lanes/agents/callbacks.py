@@ -6,7 +6,8 @@ the results under ``eval/…`` to TensorBoard, appends a row to ``evaluations.cs
 a checkpoint through :mod:`truck_lanes.agents.checkpoints`, which owns the protocol
 (docs/runs.md). The last step of a run is always evaluated, also when it is no multiple of
 ``eval_freq``. :class:`InterruptCallback` turns a Ctrl-C or a SIGTERM into a clean stop between two
-steps.
+steps. :class:`SafetyCountCallback` counts a safety layer's interventions during training
+(``safety/…`` in TensorBoard, ``safety_interventions`` in ``run.json``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ __all__ = [
     "InterruptCallback",
     "PaperEvalCallback",
     "ProgressCallback",
+    "SafetyCountCallback",
     "TrainingInterrupted",
     "checkpoint_name",
     "format_duration",
@@ -226,6 +228,49 @@ class PaperEvalCallback(BaseCallback):
             exclude=("stdout", "log", "json", "csv"),
         )
         self.logger.dump(step=int(row["timesteps"]))
+
+
+class SafetyCountCallback(BaseCallback):
+    """Counts the safety layer's interventions in the training env's steps.
+
+    Reads ``info["safety"]`` of each step (:class:`~truck_lanes.envs.safety.SafetyWrapper`).
+    Logs, at each logger dump, ``safety/<kind>_rate`` (the share of the decisions since the
+    last dump with that intervention) and ``safety/<kind>`` (the count since the run began);
+    :attr:`totals` goes into ``run.json`` as ``safety_interventions`` (docs/runs.md).
+
+    Args:
+        kinds: the layer's kinds of intervention (:data:`truck_lanes.envs.safety.KINDS`).
+        start: the totals so far (a resumed run's ``run.json``); default zero. ``from_step``
+            is the step the counts began at (0: the whole run).
+    """
+
+    def __init__(self, kinds: Sequence[str], start: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.kinds = tuple(kinds)
+        keys = ("from_step", "decisions", "episodes", *self.kinds)
+        self.totals: dict[str, int] = dict.fromkeys(keys, 0)
+        for key, value in (start or {}).items():
+            if key in self.totals and isinstance(value, int):
+                self.totals[key] = value
+
+    def _on_step(self) -> bool:
+        infos = self.locals.get("infos") or ()
+        dones = self.locals.get("dones")
+        for i, info in enumerate(infos):
+            layer = info.get("safety")
+            if layer is None:
+                continue
+            kind = layer.get("intervention", "")
+            self.totals["decisions"] += 1
+            if kind in self.totals:
+                self.totals[kind] += 1
+            if dones is not None and bool(dones[i]):
+                self.totals["episodes"] += 1
+            for k in self.kinds:
+                self.logger.record_mean(f"safety/{k}_rate", float(kind == k))
+        for k in self.kinds:
+            self.logger.record(f"safety/{k}", self.totals[k])
+        return True
 
 
 class ProgressCallback(BaseCallback):

@@ -26,6 +26,7 @@ from truck_lanes.agents.callbacks import (
     InterruptCallback,
     PaperEvalCallback,
     ProgressCallback,
+    SafetyCountCallback,
     TrainingInterrupted,
     format_duration,
 )
@@ -335,6 +336,11 @@ def resume_differences(cfg: RunConfig, run_dir: Path) -> list[str]:
     return diffs
 
 
+SAFETY_COUNTS = "safety_interventions"
+"""``run.json`` key of a run under a safety layer: its decisions, episodes and interventions
+by kind during training since step ``from_step`` (docs/runs.md)."""
+
+
 def _has_run(run_dir: Path) -> bool:
     return (
         (run_dir / EVAL_CSV).exists()
@@ -518,11 +524,25 @@ def _train(
         record.started = previous.started
         record.extra = {**previous.extra, **record.extra}
         wall_before = previous.wall_time_s
+    safety_cb = None
+    if cfg.safety != "off":
+        from truck_lanes.envs.safety import KINDS
+
+        at = point.timesteps if point is not None else 0
+        counted = record.extra.get(SAFETY_COUNTS)
+        if previous is None or previous.done_timesteps != at or not isinstance(counted, dict):
+            # No counts of this checkpoint (a run made before the counts, or a resume from
+            # an older checkpoint than run.json's): count from here, and say so.
+            counted = {"from_step": at}
+        safety_cb = SafetyCountCallback(KINDS[cfg.safety], counted)
+        record.extra[SAFETY_COUNTS] = dict(safety_cb.totals)
     record.write(run_dir)
 
     def on_checkpoint(p: ResumePoint) -> None:
         record.done_timesteps, record.last_checkpoint = p.timesteps, p.model_path.name
         record.wall_time_s = wall_before + time.perf_counter() - t0
+        if safety_cb is not None:
+            record.extra[SAFETY_COUNTS] = dict(safety_cb.totals)
         record.write(run_dir)
 
     logger = _tensorboard_logger(run_dir / "tb", point.timesteps + 1 if point else None)
@@ -541,6 +561,10 @@ def _train(
     )
     progress_cb = ProgressCallback(total, eval_cb, cfg.progress_interval_s, printer=out)
     interrupt_cb = InterruptCallback()
+    callbacks: list[Any] = [eval_cb, progress_cb, interrupt_cb]
+    if safety_cb is not None:
+        # First: a checkpoint written by eval_cb at step N then holds the counts up to N.
+        callbacks.insert(0, safety_cb)
     start = model.num_timesteps
     remaining = total - start
     algo = f" ensemble of {cfg.algo.n_members}" if cfg.algo.name == "ensemble" else ""
@@ -552,7 +576,7 @@ def _train(
     try:
         model.learn(
             total_timesteps=remaining,
-            callback=[eval_cb, progress_cb, interrupt_cb],
+            callback=callbacks,
             log_interval=LOG_INTERVAL_EPISODES,
             reset_num_timesteps=point is None,
         )
@@ -582,6 +606,8 @@ def _train(
     record.done_timesteps = model.num_timesteps
     record.status = "finished"
     record.wall_time_s = wall_before + time.perf_counter() - t0
+    if safety_cb is not None:
+        record.extra[SAFETY_COUNTS] = dict(safety_cb.totals)
     try:
         record.write(run_dir)
     except RunWriteFailed as exc:
