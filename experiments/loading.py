@@ -119,7 +119,7 @@ def load_evaluations(
                 warnings.warn(
                     f"skipping {run_dir}: not a grid run (replay {info.replay!r}, safety "
                     f"{safety!r}); PER runs are compared by "
-                    "experiments.per_comparison",
+                    "experiments.per_comparison, shielded runs by experiments.run_comparison",
                     stacklevel=2,
                 )
                 continue
