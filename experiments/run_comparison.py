@@ -74,6 +74,8 @@ HELD_OUT_SEED_BASE = 3_000_000_000
 EPISODE_SETS = {"eval": EVAL_SEED_BASE, "heldout": HELD_OUT_SEED_BASE}
 """``--sets``: episode ``i`` of a set has seed ``base + i``."""
 SAFETY_MODES = ("off", "rules", "on")
+SAFETY_LABELS = {"off": "unshielded", "rules": "rules", "on": "shielded"}
+"""The arms' names of a comparison by ``safety``: the layer the runs trained under."""
 
 DEFAULT_VALUES = {"safety": ("off", "on"), "replay": ("uniform", "per")}
 """``--values`` when not given: the paper's setting first."""
@@ -699,10 +701,7 @@ def comparison_for(
         bad = [v for v in values if v not in SAFETY_MODES]
         if bad:
             raise SystemExit(f"--values: {bad} not allowed for safety: choose from off, rules, on")
-        default_labels = tuple("unshielded" if v == "off" else f"trained {v}" for v in values)
-        default_labels = (
-            ("unshielded", "shielded") if tuple(values) == ("off", "on") else default_labels
-        )
+        default_labels = tuple(SAFETY_LABELS[v] for v in values)
         title = "Agent2-CNN trained without and with the safety layer"
         column = "training"
     else:
