@@ -5,7 +5,8 @@ Usage (from the repository root)::
     python -m experiments.run_comparison --a results/runs --b results/runs_shield --key safety
         --out results/shield_training [--envs overtake] [--seeds 0 1] [--labels A B]
         [--episodes 1000] [--sets eval heldout] [--modes off on] [--no-models]
-        [--keep-existing] [--no-figures]
+        [--keep-existing] [--checkpoint-every N [--checkpoint-mode on]
+        [--checkpoint-episodes 200]] [--no-figures]
 
 Each root uses the contract layout ``<env>/agent2-cnn/seed<k>/``. A run's arm is the value of
 ``--key`` in its ``run.json`` (``safety``: ``off``/``rules``/``on``; ``replay``:
@@ -26,13 +27,19 @@ the other value, or whose ``env.sim`` overrides differ from the ``--b`` runs' of
   episode set of ``--sets`` (``eval``: the 1,000 fixed evaluation episodes, seeds
   1,000,000,000 + i; ``heldout``: seeds 3,000,000,000 + i, docs/safety.md) under each
   ``safety=`` of ``--modes``: collision-free fraction, p̃ and interventions per episode;
-- ``comparison.md``: the same as tables, with the command that made it.
+- ``comparison.md``: the same as tables, with the command that made it;
+- with ``--checkpoint-every N``, ``checkpoints.csv``: each run's ``model_<k>.zip`` with k a
+  multiple of N (and its final model) on the first ``--checkpoint-episodes`` evaluation
+  episodes under ``safety=`` ``--checkpoint-mode``: the learning curve under the layer, drawn
+  dashed in ``curves.png``. Collected runs hold only their final model, so this needs a run
+  folder with its checkpoints (the training's own output folder as ``--b``).
 
 The final models run through :func:`experiments.baselines.row` (the harness with the layer
 of each mode, as ``results/baselines.md``), with the ``env.sim`` of their run. A missing run
 or model is a "pending" row, never an error, so the comparison can be drawn while the runs
 train. ``--no-models`` evaluates no model; ``--keep-existing`` keeps the final-model figures
-of the existing ``comparison.csv`` whose model file (its SHA-256) and episodes are unchanged.
+of the existing ``comparison.csv`` (and ``checkpoints.csv``) whose model file (its SHA-256)
+and episodes are unchanged.
 This module reads results only; the ``truck_lanes`` package never imports it.
 :mod:`experiments.per_comparison` is this comparison for ``replay``, with its own file names.
 """
@@ -381,6 +388,92 @@ def add_final_models(
     return table
 
 
+CHECKPOINT_COLUMNS = (
+    "env",
+    "arm",
+    "seed",
+    "timesteps",
+    "mode",
+    "episodes",
+    "model",
+    "model_sha256",
+    "collision_free",
+    "pi",
+    "interventions",
+    "no_safe",
+)
+
+
+def checkpoint_models(run: Run, every: int) -> list[tuple[int, Path]]:
+    """The run's ``model_<N>.zip`` with N a multiple of ``every``, and its final model."""
+    found: dict[int, Path] = {}
+    for path in run.path.glob("model_*.zip"):
+        step = path.stem.removeprefix("model_")
+        if step.isdigit() and int(step) % every == 0:
+            found[int(step)] = path
+    final = run.path / MODEL_FILE
+    if final.is_file():
+        found.setdefault(int(run.evaluations["timesteps"].iloc[-1]), final)
+    return sorted(found.items())
+
+
+def checkpoint_curves(
+    runs: Sequence[Run],
+    every: int,
+    mode: str,
+    episodes: int,
+    evaluate: Evaluator,
+    kept: pd.DataFrame | None = None,
+) -> pd.DataFrame:
+    """Each run's checkpoints every ``every`` steps on the first ``episodes`` evaluation
+    episodes under ``safety=mode``: the learning curve under a layer, which the periodic
+    evaluations (always without one) do not give. Rows of ``kept`` with the same model
+    SHA-256, mode and episodes are taken instead of evaluating again."""
+    old: dict[tuple[str, str, int], Mapping[str, Any]] = {}
+    if kept is not None:
+        for rec in kept.to_dict("records"):
+            old[(str(rec["model_sha256"]), str(rec["mode"]), int(rec["episodes"]))] = rec
+    rows = []
+    for run in runs:
+        for step, model in checkpoint_models(run, every):
+            digest = sha256(model)
+            row: dict[str, Any] = {
+                "env": run.env,
+                "arm": run.arm,
+                "seed": run.seed,
+                "timesteps": step,
+                "mode": mode,
+                "episodes": episodes,
+                "model": str(shown(model)),
+                "model_sha256": digest,
+            }
+            before = old.get((digest, mode, episodes))
+            if before is not None:
+                row.update({m: before[m] for m in EVAL_METRICS})
+            else:
+                row.update(evaluate(model, run.env, run.sim, mode, EVAL_SEED_BASE, episodes))
+            rows.append(row)
+    return pd.DataFrame(rows, columns=list(CHECKPOINT_COLUMNS))
+
+
+def checkpoints_markdown(frame: pd.DataFrame, cmp: Comparison) -> str:
+    """The checkpoint evaluations as one table."""
+    if frame.empty:
+        return "No checkpoints (`model_<N>.zip`) in the run folders: nothing evaluated."
+    out = [
+        f"| {cmp.column} | seed | step | safety | episodes | coll.-free | p̃ "
+        "| interventions / ep. |",
+        "|---" * 8 + "|",
+    ]
+    for _, r in frame.sort_values(["env", "arm", "seed", "timesteps"]).iterrows():
+        out.append(
+            f"| {r['arm']} | {int(r['seed'])} | {int(r['timesteps']) / 1000:,.0f}k | "
+            f"{r['mode']} | {int(r['episodes']):,} | {100 * r['collision_free']:.1f} % | "
+            f"{r['pi']:.3f} | {r['interventions']:.2f} |"
+        )
+    return "\n".join(out)
+
+
 # --------------------------------------------------------------------------- Markdown
 
 
@@ -556,8 +649,18 @@ def models_markdown(
 # --------------------------------------------------------------------------- figure
 
 
-def plot_curves(runs: list[Run], cmp: Comparison, envs: Sequence[str], path: Path) -> Path:
-    """Collision-free fraction and p̃ against steps, one row of panels per case."""
+def plot_curves(
+    runs: list[Run],
+    cmp: Comparison,
+    envs: Sequence[str],
+    path: Path,
+    checkpoints: pd.DataFrame | None = None,
+) -> Path:
+    """Collision-free fraction and p̃ against steps, one row of panels per case.
+
+    ``checkpoints`` (:func:`checkpoint_curves`) adds dashed lines: the checkpoints under
+    their layer, the mean over seeds.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -600,6 +703,24 @@ def plot_curves(runs: list[Run], cmp: Comparison, envs: Sequence[str], path: Pat
                     alpha=0.2,
                     linewidth=0,
                 )
+            if checkpoints is not None and not checkpoints.empty:
+                metric = "collision_free" if column == "collision_free" else "pi"
+                for arm in cmp.labels:
+                    mine = checkpoints[(checkpoints["env"] == env) & (checkpoints["arm"] == arm)]
+                    if mine.empty:
+                        continue
+                    mean = mine.groupby("timesteps")[metric].mean()
+                    ax.plot(
+                        mean.index.to_numpy() / 1e6,
+                        mean.to_numpy(),
+                        color=colors[arm],
+                        linestyle="--",
+                        marker="o",
+                        markersize=3,
+                        label=f"{arm}, checkpoints with safety={mine['mode'].iloc[0]} "
+                        f"({int(mine['episodes'].iloc[0])} ep., mean of "
+                        f"{mine['seed'].nunique()})",
+                    )
             ax.set_xlabel("training steps [M]")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
@@ -635,8 +756,14 @@ def compare(
     keep_existing: bool = False,
     figures: bool = True,
     command: str = "",
+    checkpoint_every: int = 0,
+    checkpoint_mode: str = "on",
+    checkpoint_episodes: int = 200,
 ) -> pd.DataFrame:
-    """Write ``comparison.csv``, ``comparison.md`` and ``curves.png`` under ``out``."""
+    """Write ``comparison.csv``, ``comparison.md`` and ``curves.png`` under ``out``.
+
+    With ``checkpoint_every`` > 0 also ``checkpoints.csv``: :func:`checkpoint_curves`.
+    """
     runs = load_both(a, b, cmp)
     csv = out / "comparison.csv"
     kept = pd.read_csv(csv) if keep_existing and csv.is_file() else None
@@ -644,9 +771,18 @@ def compare(
     table = add_final_models(
         comparison_table(runs, cmp), cmp, sets, modes, episodes, evaluate, kept, runs
     )
+    ckpt: pd.DataFrame | None = None
+    if checkpoint_every > 0 and evaluate is not None:
+        ckpt_csv = out / "checkpoints.csv"
+        ckpt_kept = pd.read_csv(ckpt_csv) if keep_existing and ckpt_csv.is_file() else None
+        ckpt = checkpoint_curves(
+            runs, checkpoint_every, checkpoint_mode, checkpoint_episodes, evaluate, ckpt_kept
+        )
     wall = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(csv, index=False)
+    if ckpt is not None:
+        ckpt.to_csv(out / "checkpoints.csv", index=False)
     n_models = int(table["model"].notna().sum())
     made = f"Made by `{command}`" if command else "Made by `experiments/run_comparison.py`"
     if evaluate is not None:
@@ -665,6 +801,19 @@ def compare(
         curves_markdown(table, cmp),
         training_markdown(table, cmp),
         "",
+        *(
+            []
+            if ckpt is None
+            else [
+                f"Checkpoints every {checkpoint_every:,} steps (and the final model) on the "
+                f"first {checkpoint_episodes:,} evaluation episodes with "
+                f"`safety={checkpoint_mode}` (`checkpoints.csv`, the dashed lines of the "
+                "figure):",
+                "",
+                checkpoints_markdown(ckpt, cmp),
+                "",
+            ]
+        ),
         "## Final models",
         "",
         f"Each run's `{MODEL_FILE}` ({n_models} found) on {episodes:,} episodes per set, "
@@ -675,7 +824,7 @@ def compare(
     ]
     (out / "comparison.md").write_text("\n".join(text) + "\n", encoding="utf-8")
     if figures:
-        plot_curves(runs, cmp, cmp.envs, out / "curves.png")
+        plot_curves(runs, cmp, cmp.envs, out / "curves.png", ckpt)
     return table
 
 
@@ -742,8 +891,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="keep the final-model figures of <out>/comparison.csv for unchanged models",
     )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="also evaluate the runs' model_<N>.zip with N a multiple of this (0: none)",
+    )
+    p.add_argument("--checkpoint-mode", default="on", choices=list(SAFETY_MODES))
+    p.add_argument("--checkpoint-episodes", type=int, default=200)
     p.add_argument("--no-figures", action="store_true")
     args = p.parse_args(argv)
+    if args.checkpoint_every < 0 or args.checkpoint_episodes < 1:
+        raise SystemExit(
+            "--checkpoint-every >= 0 and --checkpoint-episodes >= 1 are allowed, got "
+            f"{args.checkpoint_every} and {args.checkpoint_episodes}"
+        )
     if args.episodes < 1:
         raise SystemExit(f"--episodes: {args.episodes} is not allowed: choose a count >= 1")
     cmp = comparison_for(args.key, args.values, args.labels, args.envs, args.seeds)
@@ -765,6 +927,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         keep_existing=args.keep_existing,
         figures=not args.no_figures,
         command=" ".join(shlex.quote(w) for w in words),
+        checkpoint_every=args.checkpoint_every,
+        checkpoint_mode=args.checkpoint_mode,
+        checkpoint_episodes=args.checkpoint_episodes,
     )
     n = int(table["final_step"].notna().sum())
     m = int(table["model"].notna().sum())

@@ -263,3 +263,30 @@ def test_collect_run_takes_a_shield_folder_and_keeps_safety_on(tmp_path) -> None
     record = json.loads((dest / "run.json").read_text())
     assert record["safety"] == "on" and record["safety_interventions"] == COUNTS
     assert (dest / "final_model.zip").read_bytes() == b"M" and not (dest / "tb").exists()
+
+
+def test_checkpoints_are_evaluated_under_the_layer_and_drawn(roots, tmp_path) -> None:
+    a, b = roots
+    run = b / "overtake" / "agent2-cnn" / "seed0"
+    for step in (250_000, 500_000, 750_000):
+        (run / f"model_{step}.zip").write_bytes(f"ckpt {step}".encode())
+    out = tmp_path / "out"
+    fake = FakeEvaluator()
+    with pytest.warns(UserWarning):
+        rc.compare(a, b, shield_cmp(), out, sets=["eval"], modes=["off"], episodes=7,
+                   evaluate=fake, checkpoint_every=500_000, checkpoint_episodes=3)  # fmt: skip
+    ckpt = pd.read_csv(out / "checkpoints.csv")
+    # seed 0 of b: the 500k checkpoint and the final model; a's runs: their final models.
+    assert list(ckpt.loc[ckpt["arm"] == "shielded", "timesteps"]) == [500_000, 2_000_000]
+    assert set(ckpt["mode"]) == {"on"} and set(ckpt["episodes"]) == {3}
+    assert ckpt["pi"].eq(1.2).all() and len(ckpt) == 4
+    assert ("ckpt 500000", "on", 1_000_000_000, 3) in fake.calls
+    md = (out / "comparison.md").read_text()
+    assert "| shielded | 0 | 500k | on | 3 | 100.0 % | 1.200 | 0.50 |" in md
+    assert (out / "curves.png").read_bytes()[:8] == PNG_MAGIC
+    again = FakeEvaluator()
+    with pytest.warns(UserWarning):
+        rc.compare(a, b, shield_cmp(), out, sets=["eval"], modes=["off"], episodes=7,
+                   evaluate=again, keep_existing=True, checkpoint_every=500_000,
+                   checkpoint_episodes=3)  # fmt: skip
+    assert again.calls == []
