@@ -236,8 +236,8 @@ class SafetyCountCallback(BaseCallback):
     Reads ``info["safety"]`` of each step (:class:`~truck_lanes.envs.safety.SafetyWrapper`).
     Logs, at each logger dump, ``safety/<kind>_rate`` (the share of the decisions since the
     last dump with that intervention) and ``safety/<kind>`` (the count so far, from
-    ``from_step``);
-    :attr:`totals` goes into ``run.json`` as ``safety_interventions`` (docs/runs.md).
+    ``from_step``); :attr:`totals` goes into ``run.json`` as ``safety_interventions``
+    (docs/runs.md).
 
     Args:
         kinds: the layer's kinds of intervention (:data:`truck_lanes.envs.safety.KINDS`).
