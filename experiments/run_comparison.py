@@ -786,7 +786,8 @@ def compare(
     n_models = int(table["model"].notna().sum())
     made = f"Made by `{command}`" if command else "Made by `experiments/run_comparison.py`"
     if evaluate is not None:
-        made += f" ({wall:.0f} s for the final models)"
+        made += f" ({wall:.0f} s for the models evaluated"
+        made += ", the others kept from the last comparison.csv)" if kept is not None else ")"
     text = [
         f"# {cmp.title}",
         "",
