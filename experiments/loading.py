@@ -120,7 +120,8 @@ def load_evaluations(
                 warnings.warn(
                     f"skipping {run_dir}: not a grid run (replay {info.replay!r}, safety "
                     f"{safety!r}, algo {info.algo!r}); PER runs are compared by "
-                    "experiments.per_comparison, ensemble runs by experiments.ensemble_report",
+                    "experiments.per_comparison, shielded runs by experiments.run_comparison, "
+                    "ensemble runs by experiments.ensemble_report",
                     stacklevel=2,
                 )
                 continue
