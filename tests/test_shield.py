@@ -21,6 +21,7 @@ from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.layout import E_COLL, E_OFF, E_SET, V_V, ego_extent
 from truck_lanes.sim.leaders import ego_idm
 from truck_lanes.sim.shield import HEADWAY, LANE_GAP, ONCOMING
+from truck_lanes.sim.validation import ParamError
 
 from .scenes import ROWS, scene, sim_with
 
@@ -260,3 +261,44 @@ def test_shielded_training_stores_the_executed_action_and_shields_with_the_learn
         model.replay_buffer, np.array([LEFT]), obs, np.zeros(1), np.zeros(1, bool), infos
     )
     assert int(model.replay_buffer.actions[0].item()) == KEEP
+
+
+@pytest.mark.parametrize("penalty", [None, -10.0])
+def test_shielded_training_stores_a_refused_action_as_a_penalised_end_only_when_asked(
+    penalty: float | None,
+) -> None:
+    from truck_lanes.agents.config import RunConfig
+    from truck_lanes.agents.training import make_env, make_model
+    from truck_lanes.agents.vec_env import wrap_single_env
+
+    cfg = RunConfig(safety="on")
+    cfg.train.buffer_size = 100
+    cfg.train.shield_penalty = penalty
+    env = wrap_single_env(make_env(cfg))
+    model = make_model(cfg, env, compile_update=False)
+    obs = env.reset()
+    model._last_obs = obs
+    buf = model.replay_buffer
+    passed = [{"safety": {"action": LEFT, "intervention": "", "counts": {}}}]
+    refused = [{"safety": {"action": KEEP, "intervention": "replaced", "counts": {}}}]
+    reward = np.full(1, 0.5)
+    model._store_transition(buf, np.array([LEFT]), obs, reward, np.zeros(1, bool), passed)
+    model._store_transition(buf, np.array([LEFT]), obs, reward, np.zeros(1, bool), refused)
+    stored = [
+        (int(buf.actions[i].item()), float(buf.rewards[i].item()), bool(buf.dones[i].item()))
+        for i in range(buf.pos)
+    ]
+    if penalty is None:
+        assert stored == [(LEFT, 0.5, False), (KEEP, 0.5, False)]
+    else:
+        # The refused LEFT is stored once, as a terminal transition with the penalty, beside the
+        # executed KEEP; an action that passed gets nothing extra.
+        assert stored == [(LEFT, 0.5, False), (LEFT, penalty, True), (KEEP, 0.5, False)]
+        assert np.array_equal(buf.observations[1], obs)
+
+
+def test_a_positive_shield_penalty_is_refused_naming_the_field() -> None:
+    from truck_lanes.agents.config import TrainConfig
+
+    with pytest.raises(ParamError, match=r"train\.shield_penalty"):
+        TrainConfig(shield_penalty=5.0)

@@ -150,6 +150,10 @@ class TrainConfig:
     """Gradient-norm clipping; None (the paper) = no clipping."""
     drop_last_transition: bool = True
     """The paper's replay rule: do not store the last transition of a successful episode."""
+    shield_penalty: float | None = None
+    """Under ``safety=on``: the reward [-] of an extra, terminal transition stored for each
+    action the shield refused (the agent's own action, besides the executed one); None = store
+    only the executed action. docs/safety.md, "Shielded training"."""
     compile_update: bool = True
     """``torch.compile`` each whole update (CPU): the same results, faster, after a compile at
     the first update (its time and the gain: docs/training.md, "Speed"). Needs a C++
@@ -192,6 +196,9 @@ class TrainConfig:
             _unit(f"train.{name}", getattr(self, name))
         if self.max_grad_norm is not None:
             _positive("train.max_grad_norm", self.max_grad_norm)
+        if self.shield_penalty is not None:
+            penalty = self.shield_penalty
+            check_range(penalty <= 0, "train.shield_penalty", "<= 0 or None", penalty)
         # A mini-batch is drawn from the memory: a smaller memory cannot hold one.
         check_range(
             self.buffer_size >= self.batch_size,

@@ -157,6 +157,8 @@ class DoubleDQN(DQN):
         exploration_final_eps: ε_end.
         max_grad_norm: gradient-norm clipping; None = none.
         drop_last_transition: the paper's replay rule, see :mod:`truck_lanes.agents.buffers`.
+        shield_penalty: under a safety layer, the reward of a terminal transition stored for
+            each refused action besides the executed one; None = only the executed one.
         stats_window_size: SB3 rollout statistics window.
         tensorboard_log: SB3 TensorBoard folder.
         policy_kwargs: e.g. from :func:`truck_lanes.agents.networks.net_policy_kwargs`; the
@@ -209,6 +211,7 @@ class DoubleDQN(DQN):
         exploration_final_eps: float = _PAPER.exploration_final_eps,
         max_grad_norm: float | None = _PAPER.max_grad_norm,
         drop_last_transition: bool = _PAPER.drop_last_transition,
+        shield_penalty: float | None = _PAPER.shield_penalty,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -233,6 +236,7 @@ class DoubleDQN(DQN):
             )
         resolve_precision(precision)  # fails early on a bad name
         self.drop_last_transition = drop_last_transition
+        self.shield_penalty = shield_penalty
         if replay_buffer_class is None or issubclass(replay_buffer_class, PaperReplayBuffer):
             replay_buffer_class = replay_buffer_class or PaperReplayBuffer
             replay_buffer_kwargs = {
@@ -378,12 +382,46 @@ class DoubleDQN(DQN):
         # Under a safety layer the replay stores the executed action, so that every stored
         # transition is one the env made (docs/safety.md, "Shielded training").
         executed = [info.get("safety", {}).get("action") for info in infos]
+        wanted = np.array(buffer_action, copy=True)
         if any(a is not None for a in executed):
             buffer_action = np.array(buffer_action, copy=True)
             for i, a in enumerate(executed):
                 if a is not None:
                     buffer_action[i] = a
+        if self.shield_penalty is not None:
+            self._store_refusals(replay_buffer, wanted, buffer_action, infos)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def _store_refusals(
+        self,
+        replay_buffer: ReplayBuffer,
+        wanted: np.ndarray,
+        executed: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Store each refused action as a terminal transition with ``shield_penalty``.
+
+        Only the executed action is ever simulated, so a refused one would otherwise never get
+        a target: its Q-value follows the others', the greedy policy keeps choosing it, and the
+        agent learns to lean on the shield. The shield found that no continuation after it
+        survives, so it is scored like the end it leads to. Its next state is never read (the
+        transition is terminal); the current observation stands in for it.
+        """
+        # SB3's own choice of the observation that a transition starts from.
+        last = self._last_obs if self._vec_normalize_env is None else self._last_original_obs
+        assert last is not None
+        obs = np.asarray(last)
+        for i, info in enumerate(infos):
+            if not info.get("safety", {}).get("intervention") or wanted[i] == executed[i]:
+                continue
+            replay_buffer.add(
+                obs[i : i + 1],
+                obs[i : i + 1],
+                np.asarray(wanted[i : i + 1]),
+                np.array([self.shield_penalty], dtype=np.float32),
+                np.array([True]),
+                [{}],
+            )
 
     def _sample_action(
         self,
