@@ -34,8 +34,7 @@ it, under ``--out``:
 
 and the generated blocks of ``--docs`` (``table2``, ``crossing``, ``late``, ``learning``,
 ``before_after``, ``dips``, ``failures``, ``per``; a block the document lacks is skipped).
-The failure analysis replays the highway and overtaking models only. Runs of the ``smoke``
-experiment are left out (``--exclude-experiment``).
+Runs of the ``smoke`` experiment are left out (``--exclude-experiment``).
 """
 
 from __future__ import annotations
@@ -87,8 +86,6 @@ def analyse_failures(data: pd.DataFrame, out: Path, *, force: bool = False) -> P
     out.mkdir(parents=True, exist_ok=True)
     analysed = []
     for row in final_evaluations(data).itertuples(index=False):
-        if row.env == CROSSING:
-            continue  # collision_analysis classifies the highway's and overtaking's patterns
         model = shown(Path(str(row.run_dir)) / "final_model.zip")
         if not model.is_file():
             continue

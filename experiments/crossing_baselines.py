@@ -2,12 +2,14 @@
 
 Run (from the repository root)::
 
-    python experiments/crossing_baselines.py [--episodes 1000] [--out results/crossing/baselines]
+    python -m experiments.crossing_baselines [--episodes 1000] [--out results/crossing/baselines]
 
 Evaluates on TruckCrossing-v0's fixed evaluation seeds: the reference (IDM to the stop line,
 then the HCM's heavy-vehicle critical gap of 7.5 s), the same driver with other critical gaps
 (6.5 s is the HCM's base value, a passenger car's), ``stay`` (wait for an empty road), the
-scripted observation-only driver and ``random``. p̃ is against the reference throughout.
+scripted observation-only driver, the oracle planner (``CrossingPlanner``) and ``random``.
+p̃ is against the reference throughout; ``return`` is the mean discounted return of the env's
+reward with the training's γ = 0.99 (:mod:`experiments.crossing_returns`).
 Writes ``<out>.csv`` and ``<out>.md`` (docs/environments.md, "TruckCrossing-v0").
 """
 
@@ -20,8 +22,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from experiments.crossing_returns import GAMMA, discounted_returns
 from truck_lanes.envs import (
     EVAL_SEED_BASE,
+    CrossingPlanner,
     CrossingScriptedDriver,
     GapAcceptanceDriver,
     GapAcceptanceParams,
@@ -48,6 +52,7 @@ def drivers() -> list[tuple[Policy, str]]:
     out += [
         (make_policy("stay", "crossing"), "wait for an empty road (250 m)"),
         (CrossingScriptedDriver(), "scripted, observation only"),
+        (CrossingPlanner(), "oracle planner (future trajectories known)"),
         (make_policy("random", "crossing"), "uniform over the 4 actions"),
     ]
     return out
@@ -62,9 +67,11 @@ def main() -> None:
     t0 = time.perf_counter()
     params = make_sim_params("crossing")
     seeds = EVAL_SEED_BASE + np.arange(args.episodes)
-    # A second, fresh instance of each driver replays the same episodes (every driver is
-    # deterministic, random included: its generator is seeded) to count the standing time.
-    for (policy, note), (replay, _) in zip(drivers(), drivers(), strict=True):
+    # Fresh instances of each driver replay the same episodes (every driver is deterministic,
+    # random included: its generator is seeded) to count the standing time and the return.
+    for (policy, note), (replay, _), (again_, _) in zip(
+        drivers(), drivers(), drivers(), strict=True
+    ):
         r = evaluate(policy, "crossing", args.episodes)
         ep = r.episodes
         standing = np.zeros(args.episodes)
@@ -76,6 +83,7 @@ def main() -> None:
 
         again = run_episodes(replay, params, seeds, on_decision=count)
         assert np.array_equal(again.distance, ep.distance), "the replay differs"
+        returns = discounted_returns(again_, "crossing", seeds, GAMMA)
         t_ep = ep.distance / np.maximum(ep.mean_speed, 1e-9)
         rows.append(
             {
@@ -91,6 +99,7 @@ def main() -> None:
                 "standing_over_5s_%": 100.0 * float(np.mean(standing > 5)),
                 "near_collisions_per_episode": r.near_collisions,
                 "forced_braking_per_episode": r.forced_braking,
+                "return": float(np.mean(returns.total)),
                 "rejections": int(ep.rejections.sum()),
             }
         )
@@ -102,13 +111,14 @@ def main() -> None:
     md = [
         "# TruckCrossing-v0: reference, baselines and critical gaps",
         "",
-        f"Made by `python experiments/crossing_baselines.py --episodes {args.episodes} "
+        f"Made by `python -m experiments.crossing_baselines --episodes {args.episodes} "
         f"--out {args.out}` ({wall:.0f} s). {args.episodes} evaluation episodes per row, the "
         "same seeds for every row; p̃ against the reference. Forced braking: decisions in "
         "which a priority car braked harder than b_safe = 4 m/s² because of the truck, per "
         "episode. Standing: decisions that ended with the truck below 0.1 m/s, per episode "
-        "(mean), and the share of episodes with more than 5. Rejections: initial states redrawn by "
-        "the rejection rule, in all episodes. docs/environments.md, "
+        "(mean), and the share of episodes with more than 5. Return: the mean discounted return "
+        "of the env's reward, γ = 0.99 (experiments/crossing_returns.py). Rejections: initial "
+        "states redrawn by the rejection rule, in all episodes. docs/environments.md, "
         '"TruckCrossing-v0", describes the drivers.',
         "",
         df.to_markdown(index=False, floatfmt=".3f"),

@@ -10,7 +10,10 @@ writes and counts, per model, its failures by pattern:
   its own (right) lane, lane 0;
 - **oncoming, other**: any other collision with an oncoming car;
 - **lane change**: a collision with a same-direction car during a lane change;
-- **rear-end** (runs into the car ahead) and **hit from behind**.
+- **rear-end** (runs into the car ahead) and **hit from behind**;
+- at the crossing, the kinds of ``collision_analysis.CROSSING_KINDS`` (stopped in the
+  conflict zone, into a passing car, in front of a near car, car into the trailer, forced
+  braking only, near collision only).
 
 For the "oncoming, returning" crashes it adds their timing: the closing speed, and how long
 an oncoming car at that speed takes from the observation's horizon to the truck. The horizon
@@ -31,9 +34,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from experiments.collision_analysis import CROSSING_KINDS
 from truck_lanes.envs import make_sim_params
 
-PATTERNS = (
+LANE_PATTERNS = (
     "off road, repeated press",
     "off road, other",
     "oncoming, returning",
@@ -42,6 +46,8 @@ PATTERNS = (
     "rear-end",
     "hit from behind",
 )
+"""The highway's and the overtaking case's patterns."""
+PATTERNS = LANE_PATTERNS + CROSSING_KINDS
 _NAME = re.compile(r"failures_(?P<env>[a-z]+)_(?P<variant>[a-z0-9]+-[a-z]+)_seed(?P<seed>\d+)\.csv")
 _OWN_LANE = 0
 """The truck's own (right) lane in the overtaking case."""
@@ -49,6 +55,8 @@ _OWN_LANE = 0
 
 def pattern(row: pd.Series) -> str:
     """The pattern of one failed episode (see the module doc)."""
+    if row["kind"] in CROSSING_KINDS:
+        return str(row["kind"])
     actions = str(row.get("last_actions", "")).split()
     if row["kind"] == "off road":
         repeated = (

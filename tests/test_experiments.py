@@ -630,10 +630,25 @@ def test_failure_summary_counts_each_pattern(tmp_path: Path) -> None:
     assert df.loc[0, "failed"] == 0
     r = df.loc[1]
     assert (r["seed"], r["failed"]) == (3, 6)
-    for p in failure_summary.PATTERNS:
+    for p in failure_summary.LANE_PATTERNS:
         assert r[p] == (0 if p == "rear-end" else 1), p
     md = failure_summary.to_markdown(df, "cmd")
     assert "| agent2-cnn | 3 | 6 |" in md and "**agent2-cnn, all 1 seeds**" in md
+
+
+def test_failure_summary_counts_the_crossings_kinds_as_they_are(tmp_path: Path) -> None:
+    from experiments.collision_analysis import CROSSING_KINDS
+
+    kinds = ["in front of a near car", "in front of a near car", "forced braking only"]
+    rows = [{"model": "m.zip", "kind": k, "last_actions": "accel2 keep keep"} for k in kinds]
+    pd.DataFrame(rows).to_csv(tmp_path / "failures_crossing_agent2-cnn_seed0.csv", index=False)
+    r = failure_summary.summarise(tmp_path).loc[0]
+    assert (r["env"], r["failed"]) == ("crossing", 3)
+    for p in failure_summary.PATTERNS:
+        assert r[p] == kinds.count(p), p
+    assert set(CROSSING_KINDS) <= set(failure_summary.PATTERNS)
+    md = failure_summary.to_markdown(failure_summary.summarise(tmp_path), "cmd")
+    assert "| failed | in front of a near car | forced braking only |" in md
 
 
 def test_learning_speed_finds_each_seeds_first_learned_step_and_the_worst_after(

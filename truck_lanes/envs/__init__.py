@@ -5,6 +5,8 @@ from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide,
 from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
 from truck_lanes.envs.crossing_env import CROSSING_ACTIONS, CrossingRewardParams, TruckCrossingEnv
 from truck_lanes.envs.crossing_policies import (
+    CrossingPlanner,
+    CrossingPlannerParams,
     CrossingScriptedDriver,
     EmptyRoadDriver,
     GapAcceptanceDriver,
@@ -48,6 +50,8 @@ __all__ = [
     "SCENARIOS",
     "SHIELD_INTERVENTIONS",
     "VARIANTS",
+    "CrossingPlanner",
+    "CrossingPlannerParams",
     "CrossingRewardParams",
     "CrossingScriptedDriver",
     "EmptyRoadDriver",

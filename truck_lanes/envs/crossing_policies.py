@@ -7,6 +7,9 @@
   car approaches within sight (what never collides, and what it costs).
 - :class:`CrossingScriptedDriver`: a rule on the 27-float observation, in Agent2's
   longitudinal actions.
+- :class:`CrossingPlanner`: the oracle, a receding-horizon search with the crossing's
+  kernels as model (the highway's :class:`~truck_lanes.envs.baselines.LookaheadPlanner` for
+  the crossing).
 
 The first two act as Agent1 (action 0, the speed from IDM) and read the simulator state,
 as the other cases' reference does; they release the truck's stop-line hold through
@@ -19,9 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from truck_lanes.sim.core import BatchedSim
-from truck_lanes.sim.crossing import X_HOLD, CrossingSim, stop_line
-from truck_lanes.sim.layout import V_ACTIVE, V_DIR, V_V, V_X, V_Y
+from truck_lanes.envs.actions import action_table
+from truck_lanes.sim.core import BatchedSim, command
+from truck_lanes.sim.crossing import (
+    X_FORCED_COUNT,
+    X_HOLD,
+    CrossingSim,
+    crossing_advance,
+    stop_line,
+)
+from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, V_ACTIVE, V_DIR, V_V, V_X, V_Y
 
 KEEP, BRAKE2, BRAKE9, ACCEL2 = range(4)
 
@@ -198,3 +208,83 @@ class CrossingScriptedDriver:
             hold = np.where(ok, action, hold)
         hold = np.where((v == 0.0) & (hold == BRAKE9), KEEP, hold)
         return np.where(self._go[rows], ACCEL2, hold).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class CrossingPlannerParams:
+    """Search of :class:`CrossingPlanner`."""
+
+    horizon: float = 10.0
+    """Length of each candidate rollout [s]: from standstill at the line the truck clears the
+    far lane in about 5 s at +2 m/s², so a rollout sees the whole crossing."""
+    collision_cost: float = 1000.0
+    """Cost of a rollout that collides, in reward units [-]."""
+    penalty_cost: float = 10.0
+    """Cost per decision with a near collision or a forced braking (the env's penalties) [-]."""
+    tail: float = 8.0
+    """The speed at the end of a rollout counts as progress for this much longer [s]."""
+
+
+class CrossingPlanner:
+    """The crossing's oracle: receding-horizon search over held continuations.
+
+    At each decision it copies the state of the active rows once per candidate: each of the
+    four actions for the first decision, then held for the rest of the horizon one of *go*
+    (+2 m/s²), *keep* (0 m/s²) or *wait* (the IDM that stops at the stop line and stays
+    there). All candidates of all rows are rolled out together by the crossing's kernels.
+    The score is the env's reward over the horizon (progress Δd/15 m, with the end speed as
+    ``tail`` more seconds of progress, −10 per decision with a near collision or a forced
+    braking) minus a large cost for a collision; the first action of the best candidate is
+    executed (ties to the lower action, "keep" first).
+
+    It is an oracle: the copies hold the cars' future desired-speed trajectories.
+
+    Args:
+        params: the search; default :class:`CrossingPlannerParams`.
+    """
+
+    agent = "agent2"
+    CONTINUATIONS = (("go", 2.0, False), ("keep", 0.0, False), ("wait", 0.0, True))
+    """(name, held acceleration [m/s²], the stop-line IDM) after the first decision."""
+
+    def __init__(self, params: CrossingPlannerParams | None = None) -> None:
+        self.params = params or CrossingPlannerParams()
+        self.name = f"planner-crossing-{self.params.horizon:g}s"
+
+    def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
+        """The first action of the best candidate, per row."""
+        cs = _crossing_sim(sim)
+        pr = self.params
+        table = action_table("agent2")
+        n_actions = 4
+        cands = [(a, c) for a in range(n_actions) for c in self.CONTINUATIONS]
+        k_n, n = len(cands), len(rows)
+        rows = np.asarray(rows, dtype=np.int64)
+
+        def tile(x: np.ndarray) -> np.ndarray:
+            return np.tile(x[rows], (k_n,) + (1,) * (x.ndim - 1))
+
+        veh, ego, cx = tile(cs.veh), tile(cs.ego), tile(cs.cx)
+        starts, speeds = tile(cs.starts), tile(cs.speeds)
+        every = np.arange(k_n * n, dtype=np.int64)
+        first = np.repeat([a for a, _ in cands], n)
+        held = np.repeat([c[1] for _, c in cands], n)
+        idm = np.repeat([c[2] for _, c in cands], n)
+        cx[:, X_HOLD] = 1.0  # the "wait" IDM stops at the line; held commands ignore it
+        lateral = np.zeros(k_n * n, dtype=np.int64)
+        d0, pen0 = ego[:, E_DIST].copy(), ego[:, E_NEAR_COUNT] + cx[:, X_FORCED_COUNT]
+        steps = max(1, round(pr.horizon / cs.params.decision_interval))
+        for k in range(steps):
+            if k == 0:
+                command(ego, every, lateral, table.accel[first], table.use_idm[first], cs.p)
+            else:
+                command(ego, every, lateral, held, idm, cs.p)
+            crossing_advance(veh, ego, cx, starts, speeds, every, cs.p, cs.q)
+        progress = ego[:, E_DIST] - d0 + pr.tail * veh[:, 0, V_V]
+        score = progress / cs.params.scenario.ego_max_speed / cs.params.decision_interval
+        score -= pr.penalty_cost * (ego[:, E_NEAR_COUNT] + cx[:, X_FORCED_COUNT] - pen0)
+        score -= pr.collision_cost * (ego[:, E_COLL] != 0.0)
+        per_action = np.full((n_actions, n), -np.inf)
+        for i, (a, _) in enumerate(cands):
+            per_action[a] = np.maximum(per_action[a], score[i * n : (i + 1) * n])
+        return np.argmax(per_action, axis=0).astype(np.int64)
