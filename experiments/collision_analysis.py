@@ -41,6 +41,7 @@ from truck_lanes.envs import (
     EVAL_SEED_BASE,
     SCENARIOS,
     EpisodeStats,
+    Policy,
     make_sim_params,
     run_episodes,
 )
@@ -84,7 +85,7 @@ STOPPED = 0.1
 
 
 def _replay(
-    policy: Any,
+    policy: Policy,
     env: str,
     n: int,
     sim: dict[str, Any] | None,
@@ -109,7 +110,7 @@ def _replay(
     return ep, final["sim"], seeds, last
 
 
-def _lane_rows(policy: Any, env: str, n: int, sim: dict[str, Any] | None) -> list[dict]:
+def _lane_rows(policy: Policy, env: str, n: int, sim: dict[str, Any] | None) -> list[dict]:
     """The highway's and the overtaking case's failed episodes (the module doc's kinds)."""
     ep, sim_state, seeds, last = _replay(policy, env, n, sim)
     rows = []
@@ -227,7 +228,7 @@ class CrossingWatch:
         self._forced[rows] = now["forced_braking"][rows]
 
 
-def _crossing_rows(policy: Any, n: int, sim: dict[str, Any] | None) -> list[dict]:
+def _crossing_rows(policy: Policy, n: int, sim: dict[str, Any] | None) -> list[dict]:
     """The crossing's failed episodes, each of one of :data:`CROSSING_KINDS`."""
     params = make_sim_params("crossing", sim)
     watch = CrossingWatch(n, params)

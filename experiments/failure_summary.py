@@ -174,6 +174,11 @@ def to_markdown(df: pd.DataFrame, command: str) -> str:
         "`experiments/collision_analysis.py` (1,000 evaluation episodes per model; the",
         "patterns are defined in `experiments/failure_summary.py`).",
     ]
+    if (df["env"] == "crossing").any():
+        lines += [
+            "At the crossing an episode without a collision fails too when a car braked",
+            "harder than b_safe for the truck (forced braking) or came near it.",
+        ]
     for env, part in df.groupby("env", sort=True):
         cols = ["failed", *[p for p in PATTERNS if part[p].sum() > 0]]
         lines += ["", f"## {env}", ""]
