@@ -14,6 +14,7 @@ from truck_lanes.envs import (
     TruckCrossingEnv,
     make_policy,
     make_sim_params,
+    run_episodes,
 )
 from truck_lanes.sim import BatchedSim
 
@@ -88,11 +89,7 @@ def test_every_failure_of_a_truck_that_never_yields_gets_a_consistent_kind() -> 
         if not r["collided"]:
             assert r["forced_braking"] > 0 or r["near_collisions"] > 0
     # Every failure is found: the harness counts as many with a collision.
-    from truck_lanes.envs import run_episodes
-
-    ep = run_episodes(
-        FullThrottle(), make_sim_params("crossing"), EVAL_SEED_BASE + np.arange(n)
-    )
+    ep = run_episodes(FullThrottle(), make_sim_params("crossing"), EVAL_SEED_BASE + np.arange(n))
     assert len(crashes) == int(ep.collided.sum())
     assert ep.forced_braking is not None
     failed = ep.collided | (ep.forced_braking > 0) | (ep.near_collisions > 0)
