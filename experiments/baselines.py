@@ -4,7 +4,7 @@ Run (from the repository root)::
 
     python experiments/baselines.py [--episodes 1000] [--out results/baselines]
         [--seed-base N] [--modes off,rules,on] [--versions 0.1,0.2] [--keep CSV]
-        [--no-planner] [--no-drivers] [--render]
+        [--no-planner] [--no-drivers] [--only TEXT] [--render]
 
 Evaluates, on both cases: the reference, ``stay``, the scripted drivers (Agent1-like,
 Agent2-like), the lookahead planner (an oracle), and every shipped final model, each under
@@ -20,9 +20,12 @@ has seed ``--seed-base + i`` (default the harness's fixed evaluation seeds). Wri
 seed base) for the same policy and mode instead of evaluating it again: a row depends on
 nothing but the policy, the layer and the episodes. Rows of a CSV written before the modes
 existed read as ``safety`` False = ``off`` and True = ``rules`` (its ``+safety`` rows).
-``--no-planner`` leaves the planners out, ``--no-drivers`` every row but the models'. The
-planner with the close-up search runs without a layer (its search holds the shield's
-continuations). ``--render`` evaluates nothing and writes ``<out>.md`` again from ``<out>.csv``.
+``--no-planner`` leaves the planners out, ``--no-drivers`` every row but the models'.
+``--only TEXT`` evaluates only the rows whose policy name contains TEXT; every other row comes
+from ``--keep`` or is left out (so that a new driver's rows join a table without evaluating
+the rest again). The planners with the close-up searches run without a layer (their search
+holds the shield's continuations). ``--render`` evaluates nothing and writes ``<out>.md``
+again from ``<out>.csv``.
 
 Besides the tables, ``<out>.md`` gives per envs version and per variant (``agent2-cnn``, the
 seeds pooled) the failed episodes and the mean p̃ under each mode.
@@ -49,6 +52,7 @@ from truck_lanes.envs import (
     Policy,
     SafetyLayer,
     ScriptedDriver,
+    ceiling_params,
     evaluate,
     make_policy,
 )
@@ -72,6 +76,12 @@ def scripted(scenario: str) -> list[tuple[Policy, str]]:
         (
             LookaheadPlanner("agent2", PlannerParams(horizon=horizon, search="shield")),
             "oracle planner, close-up search",
+        ),
+        (
+            LookaheadPlanner(
+                "agent2", ceiling_params(horizon), f"planner-agent2-{horizon:g}s-ceiling"
+            ),
+            "oracle planner, ceiling search",
         ),
     ]
     if scenario == "highway":
@@ -190,6 +200,9 @@ def main() -> None:
     ap.add_argument("--no-planner", action="store_true", help="leave the planner rows out")
     ap.add_argument("--no-drivers", action="store_true", help="only the trained models' rows")
     ap.add_argument(
+        "--only", default="", help="evaluate only policies whose name contains this text"
+    )
+    ap.add_argument(
         "--render", action="store_true", help="evaluate nothing; rewrite <out>.md from <out>.csv"
     )
     args = ap.parse_args()
@@ -215,6 +228,8 @@ def main() -> None:
             key = (scenario, pol.name, mode)
             if key in kept:
                 rows.append({**kept[key], "kept": True})
+                continue
+            if args.only not in pol.name:
                 continue
             rows.append(row(pol, scenario, args.episodes, sim, kind, args.seed_base, safety=mode))
             # Written after every row: a run stopped part-way leaves its rows for --keep.
@@ -265,6 +280,7 @@ def markdown(df: pd.DataFrame, args: argparse.Namespace) -> str:
         + (f" --keep {args.keep}" if getattr(args, "keep", None) else "")
         + (" --no-planner" if getattr(args, "no_planner", False) else "")
         + (" --no-drivers" if getattr(args, "no_drivers", False) else "")
+        + (f" --only {args.only}" if getattr(args, "only", "") else "")
     )
     is_model = df["kind"] == "trained model"
     kept_note = ""

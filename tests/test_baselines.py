@@ -7,9 +7,14 @@ import numpy as np
 import pytest
 
 from truck_lanes.envs.actions import action_table, decide
-from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
+from truck_lanes.envs.baselines import (
+    LookaheadPlanner,
+    PlannerParams,
+    ScriptedDriver,
+    ceiling_params,
+)
 from truck_lanes.envs.truck_env import make_sim_params
-from truck_lanes.sim.layout import E_COLL, E_SET
+from truck_lanes.sim.layout import E_COLL, E_SET, V_X
 
 from .scenes import ROWS, scene, sim_with
 
@@ -23,10 +28,11 @@ def blocked_scene():
     )
 
 
-@pytest.mark.parametrize("search", ["idm", "shield"])
+@pytest.mark.parametrize("search", ["idm", "shield", "ceiling"])
 def test_planner_brakes_when_braking_is_the_only_good_move(search: str) -> None:
     sim = sim_with(blocked_scene())
-    planner = LookaheadPlanner("agent2", PlannerParams(search=search))
+    params = ceiling_params(8.0) if search == "ceiling" else PlannerParams(search=search)
+    planner = LookaheadPlanner("agent2", params)
     assert planner.act(sim.observe(ROWS), sim, ROWS)[0] == BRAKE9
 
 
@@ -45,12 +51,13 @@ def test_in_that_scene_every_other_move_crashes(action: int) -> None:
     assert crashed
 
 
-@pytest.mark.parametrize("search", ["idm", "shield"])
+@pytest.mark.parametrize("search", ["idm", "shield", "ceiling"])
 def test_planner_overtakes_when_the_oncoming_lane_is_clear(search: str) -> None:
     params = make_sim_params("overtake")
     sc = scene([(8.25 + 20.0 + 2.4, 0, 15.0)], ego_lane=0, ego_speed=15.0)
     sim = sim_with(sc, params, n_slots=3)
-    planner = LookaheadPlanner("agent2", PlannerParams(horizon=15.0, search=search))
+    pp = ceiling_params(15.0) if search == "ceiling" else PlannerParams(horizon=15.0, search=search)
+    planner = LookaheadPlanner("agent2", pp)
     table = action_table("agent2")
     lanes = []
     for _ in range(30):
@@ -61,6 +68,65 @@ def test_planner_overtakes_when_the_oncoming_lane_is_clear(search: str) -> None:
     # Out into the oncoming lane, past the car, and back.
     assert 1 in lanes and lanes[-1] == 0
     assert sim.veh[0, 0, 0] > sim.veh[0, 1, 0]
+
+
+def drive(sim, planner: LookaheadPlanner, decisions: int) -> list[tuple[int, float, float]]:
+    """Let ``planner`` drive, asserting that it never collides.
+
+    Returns, per decision: the setpoint lane, the truck's position ahead of car 1, and the
+    second car's ahead of the truck [m].
+    """
+    table = action_table("agent2")
+    out = []
+    for _ in range(decisions):
+        a = planner.act(sim.observe(ROWS), sim, ROWS)
+        decide(sim, ROWS, table.lateral[a], table.accel[a], table.use_idm[a])
+        assert not sim.ego[0, E_COLL]
+        x = sim.veh[0, :, V_X]
+        out.append((int(sim.ego[0, E_SET]), float(x[0] - x[1]), float(x[2] - x[0])))
+    return out
+
+
+def test_ceiling_pulls_out_behind_a_car_that_the_old_pass_gives_up_on() -> None:
+    # A car 40 m ahead at 22 m/s, the truck at 25 m/s, nothing oncoming. The close-up search
+    # as it was changes back as soon as the car is 20 m ahead of the truck's front (before
+    # the pass has begun), so its pull-outs look useless and it closes up behind the car;
+    # the ceiling's pass goes on until the car is behind.
+    params = make_sim_params("overtake")
+    sc = scene([(8.25 + 40.0 + 2.4, 0, 22.0)], ego_lane=0, ego_speed=25.0)
+    before = LookaheadPlanner("agent2", PlannerParams(horizon=15.0, search="shield"))
+    old = drive(sim_with(sc, params, n_slots=3), before, 20)
+    ceiling = LookaheadPlanner("agent2", ceiling_params(15.0))
+    new = drive(sim_with(sc, params, n_slots=3), ceiling, 20)
+    assert all(ahead < 0.0 for _, ahead, _ in old)
+    # Out within a few decisions, and past the car within the 20.
+    assert 1 in [lane for lane, _, _ in new[:8]]
+    assert new[-1][1] > 0.0
+
+
+def test_ceiling_waits_for_the_oncoming_car_and_then_passes() -> None:
+    # A car at 15 m/s 20 m ahead, an oncoming car 400 m ahead at 25 m/s: a pass cannot end
+    # before it arrives, so the truck stays in its lane until it has gone by, then passes.
+    params = make_sim_params("overtake")
+    sc = scene(
+        [(8.25 + 20.0 + 2.4, 0, 15.0), (400.0, 1, 25.0)],
+        ego_lane=0,
+        ego_speed=15.0,
+        directions=[1.0, -1.0],
+    )
+    path = drive(
+        sim_with(sc, params, n_slots=3), LookaheadPlanner("agent2", ceiling_params(15.0)), 40
+    )
+    out = [i for i, (lane, _, _) in enumerate(path) if lane == 1]
+    assert out, "it never pulled out"
+    # The oncoming car (car 2) is behind the truck whenever the truck is out.
+    assert all(path[i][2] < 0.0 for i in out)
+    assert path[-1][0] == 0 and path[-1][1] > 0.0
+
+
+def test_unknown_stranded_rule_is_named() -> None:
+    with pytest.raises(ValueError, match=r"planner\.stranded='never' is not allowed"):
+        PlannerParams(stranded="never")
 
 
 def test_scripted_agent2_brakes_behind_a_close_slow_car() -> None:

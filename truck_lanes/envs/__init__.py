@@ -2,7 +2,12 @@
 
 from truck_lanes import ENV_IDS
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table, decide, episode_end
-from truck_lanes.envs.baselines import LookaheadPlanner, PlannerParams, ScriptedDriver
+from truck_lanes.envs.baselines import (
+    LookaheadPlanner,
+    PlannerParams,
+    ScriptedDriver,
+    ceiling_params,
+)
 from truck_lanes.envs.crossing_env import CROSSING_ACTIONS, CrossingRewardParams, TruckCrossingEnv
 from truck_lanes.envs.crossing_policies import (
     CrossingScriptedDriver,
@@ -69,6 +74,7 @@ __all__ = [
     "TruckHighwayEnv",
     "TruckOvertakeEnv",
     "action_table",
+    "ceiling_params",
     "decide",
     "episode_end",
     "evaluate",

@@ -21,7 +21,17 @@ import numpy as np
 
 from truck_lanes.envs.actions import ACTION_NAMES, AGENTS, action_table
 from truck_lanes.sim.core import BatchedSim
-from truck_lanes.sim.layout import E_COLL, E_DIST, E_NEAR_COUNT, E_OFF, E_SET, V_V
+from truck_lanes.sim.layout import (
+    E_COLL,
+    E_DIST,
+    E_NEAR_COUNT,
+    E_OFF,
+    E_SET,
+    V_ACTIVE,
+    V_DIR,
+    V_V,
+    V_X,
+)
 from truck_lanes.sim.lookahead import BRAKE, FOLLOW, PASS, shield_rollout
 from truck_lanes.sim.rollout import rollout
 from truck_lanes.sim.shield import (
@@ -255,12 +265,57 @@ class PlannerParams:
     pull_out_at: tuple[int, ...] = (1, 2, 3, 5)
     """``search="shield"``: decisions after the first at which a close-up continuation
     presses left [-]."""
+    pass_clear: float = PASSED
+    """Overtaking: a pass continuation changes back once no car in the right lane is this
+    close ahead of the truck's front [m]; it must exceed the gap at which the truck pulls
+    out, or the pass changes back before it has begun."""
+    planned_costs: bool = False
+    """``search="shield"``: a close-up's later pull-out pays the lane-change cost (and the
+    first decision's exposure cost) as a pull-out now does; without it a pull-out always
+    looks cheaper one decision later, and the planner keeps putting it off [-]."""
+    stranded: str = "always"
+    """Overtaking: when a rollout that ends in the oncoming lane is stranded: ``"always"``,
+    or ``"meets"`` only where an oncoming car, at its speed and the truck at its own, would
+    meet the truck before the episode ends (the oracle knows every car there is) [-]."""
 
     def __post_init__(self) -> None:
         if self.search not in ("idm", "shield"):
             raise ParamError(
                 f"planner.search={self.search!r} is not allowed: choose one of idm, shield"
             )
+        if self.stranded not in ("always", "meets"):
+            raise ParamError(
+                f"planner.stranded={self.stranded!r} is not allowed: choose one of always, meets"
+            )
+
+
+CEILING_PASS_CLEAR = 200.0
+"""[m]: the ceiling's pass changes back only once the passed car is behind, not while it is
+still more than 20 m ahead (where the truck may pull out from)."""
+
+
+def ceiling_params(horizon: float) -> PlannerParams:
+    """The close-up search scored for p̃: the planner that bounds the learned agents.
+
+    ``search="shield"`` with the distance within the horizon as its value (``tail`` 0: a
+    final speed that the truck cannot hold behind its leader is worth nothing), a near
+    collision at 1 instead of the env's 10 (p̃ does not count it), the pass's return once the
+    passed car is behind, pull-outs charged alike whenever they are planned, and a rollout
+    stranded in the oncoming lane only where an oncoming car would still meet the truck
+    within the episode. Tuned on the tuning seeds (docs/baselines.md).
+
+    Args:
+        horizon: each rollout's length [s].
+    """
+    return PlannerParams(
+        horizon=horizon,
+        search="shield",
+        tail=0.0,
+        near_cost=1.0,
+        pass_clear=CEILING_PASS_CLEAR,
+        planned_costs=True,
+        stranded="meets",
+    )
 
 
 class LookaheadPlanner:
@@ -280,6 +335,7 @@ class LookaheadPlanner:
     Args:
         agent: the action space it acts in.
         params: the search; default :class:`PlannerParams`.
+        name: shown in tables; default ``planner-<agent>-<horizon>s[-<search>]``.
     """
 
     CONTINUATIONS: ClassVar[dict[tuple[str, str], tuple[tuple[str, float], ...]]] = {
@@ -291,12 +347,14 @@ class LookaheadPlanner:
         ("agent2", "overtake"): (("idm", 0.0), ("brisk", 0.0), ("brisk", PASSED)),
     }
 
-    def __init__(self, agent: str = "agent2", params: PlannerParams | None = None) -> None:
+    def __init__(
+        self, agent: str = "agent2", params: PlannerParams | None = None, name: str | None = None
+    ) -> None:
         _check_agent(agent)
         self.agent = agent
         self.params = params or PlannerParams()
         search = "" if self.params.search == "idm" else f"-{self.params.search}"
-        self.name = f"planner-{agent}-{self.params.horizon:g}s{search}"
+        self.name = name or f"planner-{agent}-{self.params.horizon:g}s{search}"
         self._n_actions = len(ACTION_NAMES[agent])
         self.decisions = 0
         """Decisions taken (rows times calls), for the time per decision."""
@@ -316,7 +374,11 @@ class LookaheadPlanner:
         table = action_table(self.agent)
         sc = sim.params.scenario
         conts = self.CONTINUATIONS[self.agent, sc.kind]
-        candidates = [(a, c, r) for a in range(self._n_actions) for c, r in conts]
+        candidates = [
+            (a, c, pr.pass_clear if r == PASSED else r)
+            for a in range(self._n_actions)
+            for c, r in conts
+        ]
         k_n = len(candidates)
         n = len(rows)
         veh = np.repeat(sim.veh[None], k_n, axis=0)
@@ -351,7 +413,7 @@ class LookaheadPlanner:
         score -= pr.near_cost * (ego[:, rows, E_NEAR_COUNT] - near0)
         score -= pr.collision_cost * crashed
         if sc.kind == "overtake":
-            stranded = ego[:, rows, E_SET] == sc.n_lanes - 1
+            stranded = self._stranded(veh[:, rows], ego[:, rows], sc.n_lanes - 1, sc.d_max)
             score -= pr.stranded_cost * (stranded & ~crashed) + pr.exposure_cost * exposed
         score -= pr.lane_change_cost * (table.lateral[first] != 0)[:, None]
         hard = np.maximum(-table.accel[first] * ~table.use_idm[first], 0.0) / 9.0
@@ -360,6 +422,22 @@ class LookaheadPlanner:
         for k, a in enumerate(first):
             per_action[a] = np.maximum(per_action[a], score[k])
         return per_action
+
+    def _stranded(
+        self, veh: np.ndarray, ego: np.ndarray, oncoming: int, d_max: float
+    ) -> np.ndarray:
+        """Where rollouts (``veh[..., N, V_COLS]``, ``ego[..., E_COLS]``) end stranded."""
+        out = ego[..., E_SET] == oncoming
+        if self.params.stranded == "meets":
+            # The gap from the truck's rear axle (its front is about 4 m ahead of it) closes
+            # at both speeds; the truck has d_max - distance left to drive.
+            x, v = veh[..., :1, V_X], veh[..., :1, V_V]
+            gap = veh[..., 1:, V_X] - x
+            meet = gap * v / np.maximum(v + veh[..., 1:, V_V], 1e-3)
+            to_go = (d_max - ego[..., E_DIST])[..., None]
+            live = (veh[..., 1:, V_ACTIVE] != 0.0) & (veh[..., 1:, V_DIR] < 0.0) & (gap > -20.0)
+            out &= (live & (meet < to_go)).any(axis=-1)
+        return out
 
     def _shield_scores(self, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """``search="shield"``: every action × the shield's continuations and the pull-outs.
@@ -399,17 +477,22 @@ class LookaheadPlanner:
                     np.full(n, table.lateral[a], dtype=np.int64), np.full(n, table.accel[a]),
                     np.full(n, table.use_idm[a], dtype=np.bool_), np.full(n, cont, dtype=np.int64),
                     np.full(n, pull, dtype=np.int64), True, self.agent == "agent2", oncoming,
-                    PASSED, steps, survived, ok,
+                    pr.pass_clear, steps, survived, ok,
                 )  # fmt: skip
                 crashed = (ego[:, E_COLL] != 0.0) | (ego[:, E_OFF] != 0.0)
                 score = (ego[:, E_DIST] - d0 + pr.tail * veh[:, 0, V_V]) / 25.0
                 score -= pr.near_cost * (ego[:, E_NEAR_COUNT] - near0)
                 score -= pr.collision_cost * crashed
                 if overtake:
-                    score -= pr.stranded_cost * ((ego[:, E_SET] == oncoming) & ~crashed)
+                    stranded = self._stranded(veh, ego, oncoming, sc.d_max)
+                    score -= pr.stranded_cost * (stranded & ~crashed)
                     # The first decision's exposure: change back now, not at a later one.
                     out_now = sim.ego[rows, E_SET] + table.lateral[a] == oncoming
                     score -= pr.exposure_cost * out_now
+                    if pr.planned_costs and pull >= 1:
+                        score -= pr.exposure_cost * ~out_now
+                if pr.planned_costs and pull >= 1:
+                    score -= pr.lane_change_cost
                 best[a] = np.maximum(best[a], score)
         best -= pr.lane_change_cost * (table.lateral != 0)[:, None]
         hard = np.maximum(-table.accel * ~table.use_idm, 0.0) / 9.0
