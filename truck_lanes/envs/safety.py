@@ -69,9 +69,10 @@ SAFE_ORDER = {"agent1": (0, 2, 1), "agent2": (0, 1, 3, 2, 5, 4)}
 stay, right, left; Agent2 keep, brake2, accel2, brake9, right, left (the mildest change of
 speed first, lane changes last)."""
 
-FUTURES = ("constant", "top")
-"""Futures of the shield: every sensed car's desired speed held at its current speed, or
-raised to :attr:`SafetyParams.top_speed`."""
+FUTURES = ("constant", "top", "bottom")
+"""Futures of the shield: every sensed car's desired speed held at its current speed,
+raised to :attr:`SafetyParams.top_speed`, or lowered to the bottom of the training range
+that its speed lies in (:func:`~truck_lanes.sim.lookahead.bottom_speed`)."""
 
 
 @dataclass(frozen=True)
@@ -118,8 +119,11 @@ class SafetyParams:
     seeds) [s]."""
     futures: tuple[str, ...] = FUTURES
     """Shield: the futures every safe action must survive, from :data:`FUTURES`: the sensed
-    cars at constant speed (what they do now), and all of them speeding up to
-    ``top_speed`` (oncoming cars close sooner, followers close up) [-]."""
+    cars at constant speed (what they do now), all of them speeding up to ``top_speed``
+    (oncoming cars close sooner, followers close up), and all of them slowing down to the
+    bottom of their training range (leaders close in, a car passing alongside stays there
+    longer: without it, a cut-in that misses a passing car by centimetres at constant
+    speed passed, and the car's own slight braking made it a collision) [-]."""
     top_speed: float | None = None
     """Shield: desired speed of every sensed car in the ``top`` future; None = the top of the
     training ranges, max(traffic.slow_range[1], traffic.fast_range[1]) (33.3 m/s) [m/s]."""
@@ -264,11 +268,21 @@ class LookaheadShield:
         return (FOLLOW, BRAKE, PASS) if overtake else (FOLLOW, BRAKE)
 
     def future_speeds(self, sim: BatchedSim) -> np.ndarray:
-        """Each future's desired speed for every sensed car; NaN = its current speed [m/s]."""
+        """Each future's desired speed for every sensed car [m/s].
+
+        NaN = its current speed; -1 = the bottom of its range (:meth:`speed_ranges`).
+        """
         tr = sim.params.traffic
         top = self.params.top_speed
         top = max(tr.slow_range[1], tr.fast_range[1]) if top is None else top
-        return np.array([np.nan if f == "constant" else top for f in self.params.futures])
+        code = {"constant": np.nan, "top": top, "bottom": -1.0}
+        return np.array([code[f] for f in self.params.futures])
+
+    @staticmethod
+    def speed_ranges(sim: BatchedSim) -> np.ndarray:
+        """The training ranges of the cars' desired speeds, ``(3, 2)`` (low, high) [m/s]."""
+        tr = sim.params.traffic
+        return np.array([tr.slow_range, tr.fast_range, tr.oncoming_range], dtype=float)
 
     def horizon_steps(self, sim: BatchedSim) -> int:
         """Decisions per lookahead."""
@@ -308,8 +322,8 @@ class LookaheadShield:
         starts = np.zeros((m_n, sim.n_slots, 1))
         speeds = np.zeros((m_n, sim.n_slots, 1))
         build_futures(
-            sim.veh, sim.ego, np.asarray(rows, dtype=np.int64), sim.p, sensor, speeds_f, reps,
-            veh, ego, speeds,
+            sim.veh, sim.ego, np.asarray(rows, dtype=np.int64), sim.p, sensor, speeds_f,
+            self.speed_ranges(sim), reps, veh, ego, speeds,
         )  # fmt: skip
         # Copy m = ((r * K + k) * C + c) * F + f.
         first = np.repeat(candidates.reshape(-1), c_n * f_n)

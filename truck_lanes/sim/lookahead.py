@@ -46,6 +46,26 @@ brake, back once the passed car is behind and the gaps allow."""
 
 
 @njit(cache=True)
+def bottom_speed(v: float, ranges: np.ndarray) -> float:
+    """The lowest desired speed that a car now driving at ``v`` may have [m/s].
+
+    A car drives at or below its desired speed, or slows towards it, so its desired speed
+    lies in a range ``(low, high)`` of ``ranges`` whose ``high`` is at least ``v`` (or above
+    every range, in the highest's): the lowest ``low`` of those, never above ``v``.
+    """
+    lo = np.inf
+    top_lo, top_hi = 0.0, -np.inf
+    for i in range(ranges.shape[0]):
+        if ranges[i, 1] >= v:
+            lo = min(lo, ranges[i, 0])
+        if ranges[i, 1] > top_hi:
+            top_lo, top_hi = ranges[i, 0], ranges[i, 1]
+    if np.isinf(lo):
+        lo = top_lo
+    return min(v, lo)
+
+
+@njit(cache=True)
 def build_futures(
     veh: np.ndarray,
     ego: np.ndarray,
@@ -53,6 +73,7 @@ def build_futures(
     p: np.ndarray,
     sensor_range: float,
     future_speed: np.ndarray,
+    ranges: np.ndarray,
     reps: int,
     veh_out: np.ndarray,
     ego_out: np.ndarray,
@@ -62,8 +83,9 @@ def build_futures(
 
     Copy ``m = (r * reps + i) * F + f`` holds row ``rows[r]`` in future ``f``: cars whose
     centre is over ``sensor_range`` from the ego's centre are removed, and each sensed
-    car's desired speed is ``future_speed[f]`` (NaN: its current speed), held for good
-    (``speeds_out[m, j, 0]``, a one-segment trajectory).
+    car's desired speed is ``future_speed[f]``, held for good (``speeds_out[m, j, 0]``, a
+    one-segment trajectory). NaN: its current speed; negative: :func:`bottom_speed` of its
+    current speed over the desired-speed ``ranges`` ``(R, 2)`` (low, high) [m/s].
     """
     n_f = future_speed.shape[0]
     for r in range(rows.shape[0]):
@@ -85,6 +107,8 @@ def build_futures(
                     v0 = future_speed[f]
                     if np.isnan(v0):
                         v0 = veh[b, j, V_V]
+                    elif v0 < 0.0:
+                        v0 = bottom_speed(veh[b, j, V_V], ranges)
                     speeds_out[m, j, 0] = v0
                     veh_out[m, j, V_V0] = v0
 
