@@ -13,7 +13,10 @@ Process CPU time (``time.process_time``), so that other load on a shared machine
 than in wall time. Run from the repository root::
 
     python benchmarks/bench_shield.py [--steps 3000] [--episodes 1000] [--skip-harness]
-        [--skip-env]
+        [--skip-env] [--modes off,rules,on] [--futures constant,top,bottom]
+
+``--futures`` sets the shield's futures (:attr:`~truck_lanes.envs.safety.SafetyParams.futures`;
+default: its default), for comparing the cost of a set with another.
 
 A random policy's episodes end at different times under each mode (the rule layer vetoes
 the lane changes that end them early, and a reset costs more than a step), so ``env`` rows
@@ -31,17 +34,20 @@ import numpy as np
 import truck_lanes  # noqa: F401  (registers the Truck* ids)
 from truck_lanes.envs import SafetyLayer, SafetyWrapper, ScriptedDriver, evaluate, make_sim_params
 from truck_lanes.envs.evaluation import reference_episodes
+from truck_lanes.envs.safety import SafetyParams
 
 MODES = ("off", "rules", "on")
 SEED_BASE = 2_000_000_000
 """The tuning seeds of docs/safety.md, apart from the evaluation's."""
 
 
-def env_cpu_per_step(env_id: str, mode: str, steps: int) -> float:
+def env_cpu_per_step(
+    env_id: str, mode: str, steps: int, params: SafetyParams | None = None
+) -> float:
     """CPU seconds per env step with random Agent2 actions (episodes reset as they end)."""
     env: gym.Env = gym.make(env_id, agent="agent2")
     if mode != "off":
-        env = SafetyWrapper(env, mode=mode)
+        env = SafetyWrapper(env, params, mode=mode)
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     for _ in range(50):  # compile or load the kernels outside the timing
@@ -55,10 +61,12 @@ def env_cpu_per_step(env_id: str, mode: str, steps: int) -> float:
     return (time.process_time() - t0) / steps
 
 
-def harness_cpu_per_decision(scenario: str, mode: str, episodes: int) -> float:
+def harness_cpu_per_decision(
+    scenario: str, mode: str, episodes: int, params: SafetyParams | None = None
+) -> float:
     """CPU seconds per decision per episode of a batched evaluation of scripted Agent2."""
     policy = ScriptedDriver("agent2")
-    layered = policy if mode == "off" else SafetyLayer(policy, mode=mode)
+    layered = policy if mode == "off" else SafetyLayer(policy, params, mode=mode)
     evaluate(layered, scenario, 2)  # compile or load the kernels outside the timing
     # The reference's episodes (p̃'s denominator) are cached per seed set: outside the timing.
     reference_episodes(make_sim_params(scenario), SEED_BASE, episodes)
@@ -73,13 +81,19 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--skip-harness", action="store_true")
     ap.add_argument("--skip-env", action="store_true")
+    ap.add_argument("--modes", default=",".join(MODES), help="comma-separated; off is the base")
+    ap.add_argument("--futures", default=None, help="the shield's futures, comma-separated")
     args = ap.parse_args()
+    modes = args.modes.split(",")
+    params = None if args.futures is None else SafetyParams(futures=tuple(args.futures.split(",")))
+    futures = f" futures={args.futures}" if args.futures else ""
     for env_id in () if args.skip_env else ("TruckHighway-v0", "TruckOvertake-v0"):
         base = env_cpu_per_step(env_id, "off", args.steps)
-        for mode in MODES:
-            t = base if mode == "off" else env_cpu_per_step(env_id, mode, args.steps)
+        for mode in modes:
+            t = base if mode == "off" else env_cpu_per_step(env_id, mode, args.steps, params)
             print(
-                f"env {env_id} agent2 random, safety={mode}: {1e3 * t:.3f} ms CPU per step "
+                f"env {env_id} agent2 random, safety={mode}{futures}: "
+                f"{1e3 * t:.3f} ms CPU per step "
                 f"({t / base:.2f}x off)",
                 flush=True,
             )
@@ -87,10 +101,15 @@ def main() -> None:
         return
     for scenario in ("highway", "overtake"):
         base = harness_cpu_per_decision(scenario, "off", args.episodes)
-        for mode in MODES:
-            t = base if mode == "off" else harness_cpu_per_decision(scenario, mode, args.episodes)
+        for mode in modes:
+            t = (
+                base
+                if mode == "off"
+                else harness_cpu_per_decision(scenario, mode, args.episodes, params)
+            )
             print(
-                f"harness {scenario} scripted-agent2, {args.episodes} episodes, safety={mode}: "
+                f"harness {scenario} scripted-agent2, {args.episodes} episodes, "
+                f"safety={mode}{futures}: "
                 f"{1e3 * t:.3f} ms CPU per decision per episode ({t / base:.2f}x off)",
                 flush=True,
             )

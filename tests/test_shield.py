@@ -3,6 +3,8 @@ calls safe survives its futures (docs/safety.md)."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -20,6 +22,7 @@ from truck_lanes.envs.safety import (
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.layout import E_COLL, E_OFF, E_SET, V_V, ego_extent
 from truck_lanes.sim.leaders import ego_idm
+from truck_lanes.sim.lookahead import bottom_speed
 from truck_lanes.sim.shield import HEADWAY, LANE_GAP, ONCOMING
 
 from .scenes import ROWS, scene, sim_with
@@ -125,6 +128,36 @@ def test_an_oncoming_car_that_speeds_up_forces_the_abort_or_the_pass(passed_x: f
     assert int(sim.ego[0, E_SET]) == 0
 
 
+@pytest.mark.parametrize(
+    ("car_speed", "desired"),
+    [(16.0, 16.0), (29.85, 27.6)],
+    ids=["same-speed", "passing-and-slowing"],
+)
+def test_a_change_into_a_car_alongside_is_unsafe_and_replaced(car_speed, desired) -> None:
+    # At 16 m/s in lane 1, a car alongside in lane 2. Passing at 29.85 m/s, the car clears
+    # the tractor's corner by centimetres at constant speed, and its own slight braking
+    # (desired 27.6 m/s, about -0.26 m/s²) makes the cut-in a collision 0.8 s later.
+    def make():
+        return sim_with(scene([(-0.6, 2, car_speed)], ego_speed=16.0, desired=[desired]))
+
+    assert drive(make(), Stubborn(LEFT), 1)
+    assert not safe_set(make())[LEFT]
+    sim = make()
+    layer = SafetyLayer(Stubborn(LEFT), mode="on")
+    assert layer.act(sim.observe(ROWS), sim, ROWS)[0] != LEFT
+    assert layer.interventions.counts["replaced"][0] == 1
+    assert not drive(sim, layer, 6)
+
+
+def test_without_the_bottom_future_the_slowing_car_alongside_is_missed() -> None:
+    # Why the third future exists: at constant speed or speeding up, the passing car clears.
+    sim = sim_with(scene([(-0.6, 2, 29.85)], ego_speed=16.0, desired=[27.6]))
+    two = LookaheadShield("agent2", SafetyParams(futures=("constant", "top")))
+    assert two.check(sim, ROWS, np.array([[LEFT]]))[0][0, 0]
+    bottom = LookaheadShield("agent2", SafetyParams(futures=("bottom",)))
+    assert not bottom.check(sim, ROWS, np.array([[LEFT]]))[0][0, 0]
+
+
 def test_with_q_values_the_highest_q_safe_action_is_executed() -> None:
     # Only brake9 is safe (8 m behind a car 10 m/s slower).
     sim = sim_with(scene([(HALF + 8.0, 1, 15.0)]))
@@ -185,6 +218,8 @@ def test_wrapper_in_shield_mode_reports_in_info_and_bad_modes_are_named() -> Non
         SafetyLayer(Stubborn(KEEP), mode="maybe")
     with pytest.raises(ValueError, match=r"safety\.futures=\('slow',\) is not allowed"):
         SafetyParams(futures=("slow",))
+    with pytest.raises(ValueError, match="a non-empty tuple of constant, top, bottom"):
+        SafetyParams(futures=())
     with pytest.raises(ValueError, match=r"safety\.horizon_highway=0\.0 is out of range"):
         SafetyParams(horizon_highway=0.0)
 
@@ -228,16 +263,52 @@ def test_every_action_called_safe_survives_every_future(cars, ego_speed: float) 
     safe = safe_set(sim)
     steps = shield.horizon_steps(sim)
     top = float(shield.future_speeds(sim)[1])
+    ranges = shield.speed_ranges(sim)
+    bottom = [bottom_speed(c[2], ranges) for c in cars]
     for action in np.flatnonzero(safe):
         ok = False
         for brake in (False, True):
             survived = True
-            for desired in ([c[2] for c in cars], [top] * len(cars)):
+            for desired in ([c[2] for c in cars], [top] * len(cars), bottom):
                 future = sim_with(scene(cars, ego_speed=ego_speed, desired=desired))
                 future.veh[0, 0, V_V] = ego_speed
                 survived &= _survives(future, int(action), brake, steps)
             ok |= survived
         assert ok, f"action {action} called safe, but no continuation survives every future"
+
+
+alongside = st.tuples(_floats(-HALF, HALF), st.sampled_from([0, 2]), _floats(10.0, 33.0))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    near=alongside,
+    others=st.lists(car, max_size=3),
+    ego_speed=_floats(12.0, 25.0),
+    wants=st.lists(_floats(0.0, 1.0), min_size=4, max_size=4),
+)
+def test_every_action_called_safe_survives_the_real_state(near, others, ego_speed, wants) -> None:
+    # The shield senses speeds, not the cars' desired speeds: here each car wants its own
+    # speed in the training ranges (from the bottom of the range its speed lies in to the
+    # top), a car is alongside, and each action called safe is rolled out from a copy of
+    # the real state, with its true desired speeds, by one of the shield's continuations.
+    cars = [near, *others]
+    shield = LookaheadShield("agent2")
+    probe = sim_with(scene(cars, ego_speed=ego_speed))
+    if probe.ego[0, E_COLL]:
+        return
+    top = float(shield.future_speeds(probe)[1])
+    ranges = shield.speed_ranges(probe)
+    desired = []
+    for (_, _, v), u in zip(cars, wants, strict=False):
+        lo = bottom_speed(v, ranges)
+        desired.append(lo + u * (max(top, v) - lo))
+    sim = sim_with(scene(cars, ego_speed=ego_speed, desired=desired))
+    safe = safe_set(sim)
+    steps = shield.horizon_steps(sim)
+    for action in np.flatnonzero(safe):
+        ok = any(_survives(copy.deepcopy(sim), int(action), b, steps) for b in (False, True))
+        assert ok, f"action {action} called safe, but the real state collides after it"
 
 
 def test_shielded_training_stores_the_executed_action_and_shields_with_the_learners_q() -> None:
