@@ -7,7 +7,7 @@ import copy
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from truck_lanes.envs.actions import action_table
@@ -140,7 +140,11 @@ def test_a_change_into_a_car_alongside_is_unsafe_and_replaced(car_speed, desired
     def make():
         return sim_with(scene([(-0.6, 2, car_speed)], ego_speed=16.0, desired=[desired]))
 
-    assert drive(make(), Stubborn(LEFT), 1)
+    real = make()
+    for a in (LEFT, KEEP, KEEP):
+        real.command(ROWS, np.array([a == LEFT]), np.zeros(1), np.zeros(1, bool))
+        real.advance(ROWS)
+    assert real.ego[0, E_COLL]
     assert not safe_set(make())[LEFT]
     sim = make()
     layer = SafetyLayer(Stubborn(LEFT), mode="on")
@@ -156,6 +160,14 @@ def test_without_the_bottom_future_the_slowing_car_alongside_is_missed() -> None
     assert two.check(sim, ROWS, np.array([[LEFT]]))[0][0, 0]
     bottom = LookaheadShield("agent2", SafetyParams(futures=("bottom",)))
     assert not bottom.check(sim, ROWS, np.array([[LEFT]]))[0][0, 0]
+
+
+def test_the_bottom_future_slows_each_car_to_the_bottom_of_its_range() -> None:
+    ranges = LookaheadShield.speed_ranges(sim_with(scene([])))  # slow, fast, oncoming
+    assert ranges.tolist() == [[16.7, 23.6], [26.4, 33.3], [16.7, 23.6]]
+    got = [bottom_speed(v, ranges) for v in (29.85, 24.0, 20.0, 10.0, 40.0)]
+    # Only a fast car can be above 23.6 m/s; under 16.7 m/s a car may want its own speed.
+    assert got == [26.4, 24.0, 16.7, 10.0, 26.4]
 
 
 def test_with_q_values_the_highest_q_safe_action_is_executed() -> None:
@@ -287,6 +299,9 @@ alongside = st.tuples(_floats(-HALF, HALF), st.sampled_from([0, 2]), _floats(10.
     ego_speed=_floats(12.0, 25.0),
     wants=st.lists(_floats(0.0, 1.0), min_size=4, max_size=4),
 )
+# Random scenes seldom graze: the scene of a cut-in that the constant and top futures missed
+# (the car passing alongside wants 26.4 + 0.174 * 6.9 = 27.6 m/s) is always among them.
+@example(near=(-0.6, 2, 29.85), others=[], ego_speed=16.0, wants=[0.174, 0.0, 0.0, 0.0])
 def test_every_action_called_safe_survives_the_real_state(near, others, ego_speed, wants) -> None:
     # The shield senses speeds, not the cars' desired speeds: here each car wants its own
     # speed in the training ranges (from the bottom of the range its speed lies in to the
