@@ -1,0 +1,5 @@
+- agent=agent2
+- net=cnn
+- env=overtake
+- seed=0
+- safety=on
