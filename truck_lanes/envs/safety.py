@@ -501,7 +501,9 @@ class SafetyWrapper(gym.Wrapper[np.ndarray, np.int64, np.ndarray, np.int64]):
         _check_mode(mode)
         base = env.unwrapped
         if not isinstance(getattr(base, "sim", None), BatchedSim):
-            raise ValueError("SafetyWrapper needs a truck_lanes env (TruckHighway-v0 or -v0)")
+            raise ValueError(
+                "SafetyWrapper needs a truck_lanes env (TruckHighway-v0 or TruckOvertake-v0)"
+            )
         self.params = params or SafetyParams()
         self.mode = mode
         self.kinds = KINDS[mode]
