@@ -1,0 +1,6 @@
+- agent=agent2
+- net=cnn
+- env=overtake
+- seed=0
+- safety=on
+- train.shield_penalty=-10
