@@ -17,8 +17,7 @@ import time
 from pathlib import Path
 
 from truck_lanes.agents import load_policy
-from truck_lanes.envs.evaluation import evaluate
-from truck_lanes.envs.safety import SafetyLayer, SafetyParams
+from truck_lanes.envs import SafetyLayer, SafetyParams, evaluate
 
 ENVS = ("highway", "overtake")
 

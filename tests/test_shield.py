@@ -7,11 +7,12 @@ import copy
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from truck_lanes.envs.actions import action_table
 from truck_lanes.envs.safety import (
+    FUTURES,
     LookaheadShield,
     SafetyLayer,
     SafetyParams,
@@ -293,32 +294,41 @@ def test_every_action_called_safe_survives_every_future(cars, ego_speed: float) 
 alongside = st.tuples(_floats(-HALF, HALF), st.sampled_from([0, 2]), _floats(10.0, 33.0))
 
 
+def _apart(cars: list[tuple[float, int, float]]) -> bool:
+    """A valid scene: no two cars of one lane closer than a car and a gap (10 m)."""
+    return all(
+        abs(a[0] - b[0]) > 10.0 for i, a in enumerate(cars) for b in cars[i + 1 :] if a[1] == b[1]
+    )
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     near=alongside,
     others=st.lists(car, max_size=3),
     ego_speed=_floats(12.0, 25.0),
-    wants=st.lists(_floats(0.0, 1.0), min_size=4, max_size=4),
+    future=st.sampled_from(FUTURES),
 )
-# Random scenes seldom graze: the scene of a cut-in that the constant and top futures missed
-# (the car passing alongside wants 26.4 + 0.174 * 6.9 = 27.6 m/s) is always among them.
-@example(near=(-0.6, 2, 29.85), others=[], ego_speed=16.0, wants=[0.174, 0.0, 0.0, 0.0])
-def test_every_action_called_safe_survives_the_real_state(near, others, ego_speed, wants) -> None:
-    # The shield senses speeds, not the cars' desired speeds: here each car wants its own
-    # speed in the training ranges (from the bottom of the range its speed lies in to the
-    # top), a car is alongside, and each action called safe is rolled out from a copy of
-    # the real state, with its true desired speeds, by one of the shield's continuations.
+# The cut-in that the constant and top futures missed: a car passing alongside that slows.
+@example(near=(-0.6, 2, 29.85), others=[], ego_speed=16.0, future="bottom")
+def test_every_action_called_safe_survives_the_real_state(near, others, ego_speed, future) -> None:
+    # The shield senses speeds, not the cars' desired speeds. Here every car's true desired
+    # speed is what one of its futures says (its guarantee; mixtures of futures are outside
+    # it, docs/safety.md), a car is alongside, and each action called safe is rolled out from
+    # a copy of the real state, not from the shield's own copies, by one of its continuations.
     cars = [near, *others]
+    assume(_apart(cars))
     shield = LookaheadShield("agent2")
     probe = sim_with(scene(cars, ego_speed=ego_speed))
     if probe.ego[0, E_COLL]:
         return
     top = float(shield.future_speeds(probe)[1])
     ranges = shield.speed_ranges(probe)
-    desired = []
-    for (_, _, v), u in zip(cars, wants, strict=False):
-        lo = bottom_speed(v, ranges)
-        desired.append(lo + u * (max(top, v) - lo))
+    wanted = {
+        "constant": lambda v: v,
+        "top": lambda v: top,
+        "bottom": lambda v: bottom_speed(v, ranges),
+    }
+    desired = [wanted[future](v) for _, _, v in cars]
     sim = sim_with(scene(cars, ego_speed=ego_speed, desired=desired))
     safe = safe_set(sim)
     steps = shield.horizon_steps(sim)
