@@ -382,7 +382,8 @@ class DoubleDQN(DQN):
         # Under a safety layer the replay stores the executed action, so that every stored
         # transition is one the env made (docs/safety.md, "Shielded training").
         executed = [info.get("safety", {}).get("action") for info in infos]
-        wanted = np.array(buffer_action, copy=True)
+        # The agent's own actions: ``buffer_action`` is only rebound below, never changed.
+        wanted = buffer_action
         if any(a is not None for a in executed):
             buffer_action = np.array(buffer_action, copy=True)
             for i, a in enumerate(executed):
