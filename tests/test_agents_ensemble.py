@@ -179,6 +179,76 @@ def test_members_are_independent_bit_for_bit():
     assert not th.equal(a[j], b[j])
 
 
+def _fresh_prior_q(m: EnsembleDQN) -> th.Tensor:
+    """(rows, K, 2, A): the prior networks run now on every stored row's s and s'."""
+    buf = m.replay_buffer
+    n = buf.size()
+    obs, _, nxt, _, _ = buf.storage()
+    with th.no_grad():
+        p_s, p_next = m.policy.prior(obs[:n]), m.policy.prior(nxt[:n])
+    return th.stack((p_s, p_next), dim=2).permute(1, 0, 2, 3)
+
+
+def test_the_prior_cache_holds_every_stored_rows_prior_values():
+    m = trained("cnn")
+    m.learn(150, reset_num_timesteps=False)  # rows stored after the cache was attached
+    buf = m.replay_buffer
+    assert buf.has_prior
+    n = buf.size()
+    th.testing.assert_close(th.from_numpy(buf.prior_q[:n]), _fresh_prior_q(m), rtol=0, atol=1e-5)
+    assert not buf.prior_q[n:].any()  # nothing beyond the stored rows
+
+
+def test_the_update_with_cached_priors_equals_the_one_that_runs_them():
+    m = trained("cnn")
+    idx = m.replay_buffer.sample_member_indices(32)
+    flat, sq, target, prior = _state(m)
+    steps = [th.zeros(()) for _ in m._engine.flat.params]  # type: ignore[union-attr]
+    lr = th.tensor(m.policy.optimizer.param_groups[0]["lr"])
+    storage = m.replay_buffer.storage()
+    m.replay_buffer.attach_prior(m.policy.prior)
+    cache = m.replay_buffer.prior_storage()
+    assert cache is not None
+    cached = (*storage, cache)
+    f1, s1 = flat.clone(), sq.clone()
+    loss1, td1, _ = _fused(m)(f1, s1, target, storage, idx, None, lr, steps, None, prior)
+    steps = [th.zeros(()) for _ in m._engine.flat.params]  # type: ignore[union-attr]
+    f2, s2 = flat.clone(), sq.clone()
+    loss2, td2, _ = _fused(m)(f2, s2, target, cached, idx, None, lr, steps, None, prior)
+    assert not th.equal(f2, flat)  # it did update
+    th.testing.assert_close(f2, f1, rtol=1e-5, atol=1e-7)
+    th.testing.assert_close(s2, s1, rtol=1e-5, atol=1e-10)
+    th.testing.assert_close(loss2, loss1, rtol=1e-5, atol=1e-6)
+    th.testing.assert_close(td2, td1, rtol=1e-5, atol=1e-5)
+
+
+def test_the_prior_cache_is_rebuilt_for_a_copied_or_loaded_buffer(tmp_path):
+    m = trained("cnn")  # itself a copy
+    assert not m.replay_buffer.has_prior  # derived state, never copied or pickled
+    m.engine_batch(32)
+    assert m.replay_buffer.has_prior
+    expected = _fresh_prior_q(m)
+    n = m.replay_buffer.size()
+    copied = copy.deepcopy(m)
+    assert not copied.replay_buffer.has_prior
+    copied.engine_batch(32)
+    th.testing.assert_close(
+        th.from_numpy(copied.replay_buffer.prior_q[:n]), expected, rtol=0, atol=1e-5
+    )
+    m.save_replay_buffer(tmp_path / "buf.pkl")
+    m.replay_buffer.prior_q[:] = 0.0  # a loaded buffer must not depend on this one
+    fresh = copy.deepcopy(m)
+    fresh.load_replay_buffer(tmp_path / "buf.pkl")
+    assert not fresh.replay_buffer.has_prior
+    fresh.engine_batch(32)
+    th.testing.assert_close(
+        th.from_numpy(fresh.replay_buffer.prior_q[:n]), expected, rtol=0, atol=1e-5
+    )
+    other = trained("cnn", k=3)
+    with pytest.raises(ValueError, match="prior has 3 members, the replay masks 10"):
+        m.replay_buffer.attach_prior(other.policy.prior)
+
+
 def test_priors_never_change_and_survive_save_load(tmp_path):
     m = trained("cnn")
     prior = [p.detach().clone() for p in m.policy.prior.parameters()]

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -511,7 +512,9 @@ class DoubleDQN(DQN):
         optimizer.step()
         return loss, td_abs
 
-    def engine_batch(self, batch_size: int) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
+    def engine_batch(
+        self, batch_size: int
+    ) -> tuple[Sequence[th.Tensor], th.Tensor, th.Tensor | None, Any]:
         """A mini-batch for the hand-written engine: (storage, rows, weights, indices).
 
         With the paper's uniform replay on a CPU, the storage is the whole replay memory and
