@@ -35,6 +35,7 @@ and the figures again from ``<out>.csv``.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shlex
 import sys
@@ -59,6 +60,8 @@ GROUP = "agent2-cnn"
 """The agent-net of the ensemble runs, and of the DQN models they are set against."""
 SEEDS = (0, 1, 2)
 """The ensemble runs' training seeds (three per case)."""
+PAPER_STEPS = 2_000_000
+"""The paper's training length of a CNN agent [steps] (docs/training.md)."""
 THRESHOLD = 0.02
 """The cv rule's threshold of the main tables: the author's (Hoel et al. 2020)."""
 DQN_SAFETY = ("off", "rules", "on")
@@ -102,6 +105,35 @@ def ensemble_models(root: Path, env: str, seeds: Iterable[int]) -> dict[int, Pat
                 out[seed] = path
                 break
     return out
+
+
+def training_steps(model: Path) -> int | None:
+    """The steps the run of ``model`` trained for (its ``run.json``), or None if unknown."""
+    run = model.parent / "run.json"
+    if not run.is_file():
+        return None
+    done = json.loads(run.read_text(encoding="utf-8")).get("done_timesteps")
+    return None if done is None else int(done)
+
+
+def training_text(ensembles: dict[str, dict[int, Path | None]]) -> str:
+    """The report's statement of how long each ensemble run in it trained."""
+    parts = []
+    for env, models in ensembles.items():
+        for seed, model in models.items():
+            if model is None:
+                continue
+            steps = training_steps(model)
+            parts.append(f"{env} seed {seed} {'?' if steps is None else f'{steps:,}'}")
+    if not parts:
+        return ""
+    lengths = {p.rsplit(" ", 1)[1] for p in parts}
+    note = (
+        ""
+        if lengths == {f"{PAPER_STEPS:,}"}
+        else f" **Shorter than the paper's {PAPER_STEPS:,} steps where less.**"
+    )
+    return f"Training steps of the ensemble runs: {'; '.join(parts)}.{note}"
 
 
 def dqn_models(root: Path, env: str) -> list[Path]:
@@ -706,8 +738,9 @@ def render_md(
     figures: dict[str, str],
     trace: dict[str, Any] | None,
     ood_csv: str,
+    training: str = "",
 ) -> str:
-    """``<out>.md`` from the rows of ``<out>.csv``."""
+    """``<out>.md`` from the rows of ``<out>.csv``; ``training``: :func:`training_text`."""
     cv = cv_label(threshold)
     done = frame[frame["status"] == "done"]
     wall = (
@@ -723,6 +756,7 @@ def render_md(
         f"Made by `{command}` ({wall / 60:.0f} min of evaluation in all, the reused rows' "
         f"included). {pending_text(frame, n_expected)}",
         "",
+        *([training, ""] if training else []),
         f"The ensemble is Agent2-CNN, K = 10 randomized-prior members (docs/ensemble.md); DQN "
         f"is Agent2-CNN of the committed grid (results/runs). Each row is evaluated on the "
         f"same fixed episodes of its variant ({', '.join(f'{n:,}' for n in n_eps) or '–'} per "
@@ -937,6 +971,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         figures=figures,
         trace=trace,
         ood_csv=str(args.ood),
+        training=training_text(ensembles),
     )
     md_path.write_text(md, encoding="utf-8")
     print(f"wrote {csv_path}, {md_path} and {len(figures)} figures in {fig_dir}", file=sys.stderr)

@@ -203,3 +203,16 @@ def test_the_report_evaluates_what_exists_and_a_rerun_only_what_is_missing(
     assert "policies: 0 evaluations to run" in err and "sweep: 0" not in err
     assert "threshold sweep (0.02, 1e+09): 0 evaluations to run" in err
     assert len(pd.read_csv(out.with_suffix(".csv"))) == len(frame)
+
+
+def test_the_report_states_each_runs_training_length(tmp_path: Path) -> None:
+    short, full = tmp_path / "a" / "final_model.zip", tmp_path / "b" / "final_model.zip"
+    for model, steps in ((short, 1_000_000), (full, er.PAPER_STEPS)):
+        model.parent.mkdir()
+        (model.parent / "run.json").write_text(json.dumps({"done_timesteps": steps}))
+    text = er.training_text({"highway": {0: short, 1: None}, "overtake": {0: full}})
+    assert text.startswith("Training steps of the ensemble runs: highway seed 0 1,000,000; ")
+    assert "overtake seed 0 2,000,000" in text and "seed 1" not in text
+    assert "Shorter than the paper's 2,000,000 steps" in text
+    assert "Shorter" not in er.training_text({"overtake": {0: full}})
+    assert er.training_text({"highway": {0: None}}) == ""
