@@ -136,6 +136,60 @@ def training_text(ensembles: dict[str, dict[int, Path | None]]) -> str:
     return f"Training steps of the ensemble runs: {'; '.join(parts)}.{note}"
 
 
+def equal_steps_lines(
+    ensembles: dict[str, dict[int, Path | None]], dqn: dict[str, list[Path]]
+) -> list[str]:
+    """A table of the periodic evaluations at the ensemble runs' length, DQN's beside them.
+
+    Both come from the runs' ``evaluations.csv``: the 1,000 fixed training-distribution
+    episodes, the ensemble's mean-Q policy and DQN's greedy one, at the last evaluated step
+    of each ensemble run and the same step of every DQN run. So the two are compared at
+    equal training where the ensemble trained less than the grid.
+    """
+    rows = []
+    for env, models in ensembles.items():
+        for seed, model in models.items():
+            csv = None if model is None else model.parent / "evaluations.csv"
+            if csv is None or not csv.is_file():
+                continue
+            own = pd.read_csv(csv).iloc[-1]
+            step = int(own["timesteps"])
+            theirs = []
+            for path in dqn.get(env, []):
+                ev = path.parent / "evaluations.csv"
+                if ev.is_file():
+                    at = pd.read_csv(ev)
+                    theirs.append(at[at["timesteps"] == step])
+            grid = pd.concat(theirs) if theirs else pd.DataFrame()
+            dqn_text = (
+                f"{100 * grid['collision_free'].mean():.1f} ± "
+                f"{100 * grid['collision_free'].std():.1f} % / "
+                f"{grid['performance_index'].mean():.3f} ± "
+                f"{grid['performance_index'].std():.3f} ({len(grid)} seeds)"
+                if len(grid)
+                else "–"
+            )
+            rows.append(
+                f"| {env} | {seed} | {step:,} | {100 * own['collision_free']:.1f} % / "
+                f"{own['performance_index']:.3f} | {dqn_text} |"
+            )
+    if not rows:
+        return []
+    return [
+        "## At equal training steps",
+        "",
+        "The periodic evaluations of the runs (`evaluations.csv`: the 1,000 fixed episodes of "
+        "the training distribution, every 50k steps) at the last step of each ensemble run: "
+        "the ensemble's mean-Q policy, and the grid's DQN runs at the same step (mean ± "
+        "standard deviation over their seeds). Collision-free / p̃.",
+        "",
+        "| case | ensemble seed | steps | ensemble `mean` | DQN at the same step |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
 def dqn_models(root: Path, env: str) -> list[Path]:
     """The committed grid's final DQN models of ``env``, by seed."""
     return sorted(Path(root).glob(f"{env}/{GROUP}/seed*/final_model.zip"))
@@ -739,8 +793,12 @@ def render_md(
     trace: dict[str, Any] | None,
     ood_csv: str,
     training: str = "",
+    equal_steps: Sequence[str] = (),
 ) -> str:
-    """``<out>.md`` from the rows of ``<out>.csv``; ``training``: :func:`training_text`."""
+    """``<out>.md`` from the rows of ``<out>.csv``.
+
+    ``training``: :func:`training_text`; ``equal_steps``: :func:`equal_steps_lines`.
+    """
     cv = cv_label(threshold)
     done = frame[frame["status"] == "done"]
     wall = (
@@ -782,6 +840,7 @@ def render_md(
     lines += ["## In distribution", ""]
     for env in CASES:
         lines += [f"### {env}", "", policy_table(frame, env, TRAIN_VARIANT, policies), ""]
+    lines += list(equal_steps)
     lines += ["## Out of distribution", ""]
     ood_policies = [("dqn", "off"), ("dqn", "rules"), ("dqn", "on"), ("mean", "off"), (cv, "off")]
     for env in CASES:
@@ -972,6 +1031,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         trace=trace,
         ood_csv=str(args.ood),
         training=training_text(ensembles),
+        equal_steps=equal_steps_lines(ensembles, dqn),
     )
     md_path.write_text(md, encoding="utf-8")
     print(f"wrote {csv_path}, {md_path} and {len(figures)} figures in {fig_dir}", file=sys.stderr)

@@ -216,3 +216,25 @@ def test_the_report_states_each_runs_training_length(tmp_path: Path) -> None:
     assert "Shorter than the paper's 2,000,000 steps" in text
     assert "Shorter" not in er.training_text({"overtake": {0: full}})
     assert er.training_text({"highway": {0: None}}) == ""
+
+
+def test_the_equal_steps_table_sets_the_ensemble_against_dqn_at_its_length(
+    tmp_path: Path,
+) -> None:
+    def run(name: str, rows: list[tuple[int, float, float]]) -> Path:
+        model = tmp_path / name / "final_model.zip"
+        model.parent.mkdir()
+        frame = pd.DataFrame(rows, columns=["timesteps", "collision_free", "performance_index"])
+        frame.to_csv(model.parent / "evaluations.csv", index=False)
+        return model
+
+    ens = run("ens", [(50_000, 1.0, 0.01), (100_000, 0.9, 1.05)])
+    dqn = [
+        run("dqn0", [(50_000, 0.0, 0.2), (100_000, 1.0, 1.10), (150_000, 0.5, 0.5)]),
+        run("dqn1", [(50_000, 0.0, 0.2), (100_000, 0.8, 1.00), (150_000, 0.5, 0.5)]),
+    ]
+    lines = er.equal_steps_lines({"overtake": {0: ens, 1: None}}, {"overtake": dqn})
+    rows = [line for line in lines if line.startswith("| overtake")]
+    dqn_cell = "90.0 ± 14.1 % / 1.050 ± 0.071 (2 seeds)"
+    assert rows == [f"| overtake | 0 | 100,000 | 90.0 % / 1.050 | {dqn_cell} |"]
+    assert er.equal_steps_lines({"overtake": {0: None}}, {"overtake": dqn}) == []
