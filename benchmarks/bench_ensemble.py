@@ -89,12 +89,8 @@ def state_memory(k: int, buffer_size: int) -> dict[str, float]:
     buf = MaskedReplayBuffer(buffer_size, env.observation_space, env.action_space, n_members=k)
     arrays = [buf.observations, buf.next_observations, buf.actions, buf.rewards, buf.dones]
     arrays += [buf.timeouts, buf.terminals, buf.masks]
-    # The prior cache: p_k(s) and p_k(s') per row and member, float32.
-    n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
-    prior_cache = buffer_size * k * 2 * n_actions * 4
-    out["replay_MB"] = (sum(a.nbytes for a in arrays) + prior_cache) / 1e6
+    out["replay_MB"] = sum(a.nbytes for a in arrays) / 1e6
     out["replay_masks_MB"] = buf.masks.nbytes / 1e6
-    out["replay_prior_cache_MB"] = prior_cache / 1e6
     return out
 
 

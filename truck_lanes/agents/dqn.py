@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import io
 import pathlib
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -512,9 +511,7 @@ class DoubleDQN(DQN):
         optimizer.step()
         return loss, td_abs
 
-    def engine_batch(
-        self, batch_size: int
-    ) -> tuple[Sequence[th.Tensor], th.Tensor, th.Tensor | None, Any]:
+    def engine_batch(self, batch_size: int) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
         """A mini-batch for the hand-written engine: (storage, rows, weights, indices).
 
         With the paper's uniform replay on a CPU, the storage is the whole replay memory and

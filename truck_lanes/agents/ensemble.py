@@ -22,7 +22,6 @@ target and prior networks stacked on a leading member axis, each on its own mini
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -170,13 +169,6 @@ class MaskedReplayBuffer(PaperReplayBuffer):
     (``drop_last_transition``) gets no mask. Member k samples uniformly (with replacement)
     among the stored transitions of its mask.
 
-    With the priors attached (:meth:`attach_prior`), the buffer also keeps every stored row's
-    prior Q-values p_k(s) and p_k(s') of each member (``prior_q``, β-free). The priors never
-    change, so the update reads them instead of running the prior networks over each
-    mini-batch (docs/ensemble.md, "Speed and memory"). The cache is derived state: it is not
-    pickled, and :meth:`attach_prior` rebuilds it from the priors for a loaded or copied
-    buffer.
-
     Args:
         buffer_size: capacity in transitions.
         observation_space: the env's observation space.
@@ -202,72 +194,16 @@ class MaskedReplayBuffer(PaperReplayBuffer):
         self.n_members = int(n_members)
         self.mask_probability = float(mask_probability)
         self.masks = np.zeros((buffer_size, self.n_members), dtype=bool)
-        self.prior_q: np.ndarray | None = None
-        """(rows, K, 2, n_actions) float32: p_k(s) and p_k(s') of each storage row, or None."""
-        self._prior_net: EnsembleQNet | None = None
         super().__init__(buffer_size, observation_space, action_space, **kwargs)
 
     def _make_views(self) -> None:
         super()._make_views()
         self._masks_t = th.from_numpy(self.masks)
-        self._prior_q_t = (
-            None
-            if self.prior_q is None
-            else th.from_numpy(self.prior_q).view(-1, 2 * self.prior_q.shape[-1])
-        )
 
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
-        for name in ("_masks_t", "_prior_q_t", "_prior_net", "prior_q"):
-            state.pop(name, None)
+        state.pop("_masks_t", None)
         return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(prior_q=None, _prior_net=None)
-        super().__setstate__(state)
-
-    @property
-    def has_prior(self) -> bool:
-        """Whether the prior cache is attached and filled for every stored row."""
-        return self._prior_net is not None and self.prior_q is not None
-
-    @th.no_grad()
-    def _prior_rows(self, rows: np.ndarray) -> np.ndarray:
-        """(len(rows), K, 2, n_actions): the attached priors on the rows' s and s'."""
-        assert self._prior_net is not None
-        both = th.cat((self._obs_t[rows], self._next_obs_t[rows]))
-        q = self._prior_net(both)  # (K, 2n, A)
-        n = len(rows)
-        return th.stack((q[:, :n], q[:, n:]), dim=2).permute(1, 0, 2, 3).numpy()
-
-    def attach_prior(self, prior: EnsembleQNet, chunk: int = 4096) -> None:
-        """Keep the prior Q-values of every row, computing them now for the rows stored.
-
-        Args:
-            prior: the ensemble's fixed prior networks (K members, on the CPU).
-            chunk: rows per forward pass while filling.
-
-        Raises:
-            ValueError: ``prior`` has another number of members than the masks.
-        """
-        if prior.n_members != self.n_members:
-            raise ValueError(
-                f"prior has {prior.n_members} members, the replay masks {self.n_members}"
-            )
-        n_actions = int(prior(self._obs_t[:1]).shape[-1])
-        shape = (self._obs_t.shape[0], self.n_members, 2, n_actions)
-        if self.prior_q is None or self.prior_q.shape != shape:
-            self.prior_q = np.zeros(shape, dtype=np.float32)
-            self._prior_q_t = th.from_numpy(self.prior_q).view(-1, 2 * n_actions)
-        self._prior_net = prior
-        upper = self._upper()
-        for start in range(0, upper, chunk):
-            rows = np.arange(start, min(start + chunk, upper))
-            self.prior_q[rows] = self._prior_rows(rows)
-
-    def prior_storage(self) -> th.Tensor | None:
-        """(rows · K, 2 · n_actions): row r · K + k holds member k's p(s), p(s') of row r."""
-        return self._prior_q_t if self.has_prior else None
 
     def add(
         self,
@@ -283,10 +219,6 @@ class MaskedReplayBuffer(PaperReplayBuffer):
         super().add(obs, next_obs, action, reward, done, infos)
         if self.n_dropped == dropped:
             self.masks[pos] = np.random.rand(self.n_members) < self.mask_probability  # noqa: NPY002 (SB3's generator)
-            if self.has_prior:
-                assert self.prior_q is not None
-                rows = pos * self.n_envs + np.arange(self.n_envs)
-                self.prior_q[rows] = self._prior_rows(rows)
 
     def member_sizes(self) -> np.ndarray:
         """(K,) the number of stored transitions each member sees."""
@@ -453,23 +385,11 @@ class EnsembleDQN(DoubleDQN):
 
     # ----------------------------------------------------------------- learning
 
-    def engine_batch(
-        self, batch_size: int
-    ) -> tuple[Sequence[th.Tensor], th.Tensor, th.Tensor | None, Any]:
-        """The whole storage plus its prior cache, and (K, B) rows: each member's mini-batch.
-
-        Member k's rows come from its mask; the storage's sixth tensor is the prior cache
-        (:meth:`MaskedReplayBuffer.prior_storage`), which the update reads in place of the
-        prior networks' forward pass.
-        """
+    def engine_batch(self, batch_size: int) -> tuple[TensorBatch, th.Tensor, th.Tensor | None, Any]:
+        """The whole storage and (K, B) rows: each member's mini-batch from its mask."""
         buffer = self.replay_buffer
         assert isinstance(buffer, MaskedReplayBuffer)
-        if not buffer.has_prior:  # a new, loaded or copied buffer: (re)build its prior cache
-            buffer.attach_prior(self.policy.prior)
-        cache = buffer.prior_storage()
-        assert cache is not None
-        storage = (*buffer.storage(), cache)
-        return storage, buffer.sample_member_indices(batch_size), None, None
+        return buffer.storage(), buffer.sample_member_indices(batch_size), None, None
 
     def _sample(self, batch_size: int) -> tuple[TensorBatch, th.Tensor | None, Any]:
         # Only the autograd engine samples this way; the ensemble has none.

@@ -538,8 +538,7 @@ class FusedUpdate:
         act_obs: th.Tensor | None,
         prior_flat: th.Tensor | None = None,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
-        obs_all, act_all, next_obs_all, done_all, rew_all = storage[:5]
-        prior_cache = storage[5] if len(storage) > 5 else None
+        obs_all, act_all, next_obs_all, done_all, rew_all = storage
         if idx.dim() == 2:  # (K, B): member k's mini-batch in row k
             rows = idx.reshape(-1)
             obs, actions, next_obs, dones, rewards = (
@@ -562,17 +561,7 @@ class FusedUpdate:
         if prior_flat is not None:
             # Q = f + β·p: the prior shifts every Q-value, online and target alike, and
             # gets no gradient (dL/df = dL/dQ).
-            if prior_cache is not None and idx.dim() == 2:
-                # The fixed priors' values, cached per row and member when stored: row
-                # r · K + k holds member k's p(s) and p(s') of storage row r.
-                k = idx.shape[0]
-                member = th.arange(k, device=idx.device).unsqueeze(1)
-                cached = prior_cache.index_select(0, (idx * k + member).reshape(-1))
-                cached = cached.view(k, b, 2, -1)
-                p_both = th.cat((cached[:, :, 0], cached[:, :, 1]), dim=1)
-            else:
-                p_both = q_forward(self.spec, self._views(prior_flat), both)[0]
-            prior = self.prior_scale * p_both
+            prior = self.prior_scale * q_forward(self.spec, self._views(prior_flat), both)[0]
             q_all = q_all + prior
             next_q_target = next_q_target + prior[..., b:, :]
         q, next_q_online = q_all[..., :b, :], q_all[..., b:, :]
@@ -640,10 +629,7 @@ class FusedUpdate:
             target_flat: the target net's flat parameters.
             storage: (observations, actions, next observations, dones, rewards), one row per
                 transition: the whole replay storage (``PaperReplayBuffer.storage``) or an
-                already sampled mini-batch. With a member axis and ``prior_flat``, an
-                optional sixth tensor holds the priors' cached values
-                (``MaskedReplayBuffer.prior_storage``), used instead of the prior's forward
-                pass.
+                already sampled mini-batch.
             idx: (B,) rows of ``storage`` that form the mini-batch.
             weights: (B,) importance-sampling weights of the rows (prioritized replay), or
                 None (uniform replay).
