@@ -79,6 +79,10 @@ MATCH_PI = 0.01
 """p̃ closer than this [-] counts as equal."""
 MOST = 0.5
 """The cv rule "removes most collisions" where it removes more than this share of them."""
+KEEP_PI = 0.01
+"""A working threshold keeps the `mean` policy's in-distribution p̃ within this share of it."""
+FALLBACK_THROUGHOUT = 0.5
+"""A rule that falls back in at least this share of in-distribution episodes is flagged."""
 SEARCH_EPISODES = 100
 """Episodes searched for the c_v figure's ``standstill`` episode."""
 POLICY_NAMES = {
@@ -557,43 +561,127 @@ def claims(frame: pd.DataFrame, threshold: float) -> list[str]:
     verdicts = []
     nothing = 0
     for env in CASES:
-        for variant in VARIANTS[env][1:]:
-            mean = summary(frame, env, variant, "mean")
-            rule = summary(frame, env, variant, cv)
-            dqn = summary(frame, env, variant, "dqn")
-            if mean is None or rule is None:
-                lines.append(f"- {env} `{variant}`: pending (no evaluated ensemble model).")
-                continue
-            base, left = mean["failures_per_1000"], rule["failures_per_1000"]
-            vs_dqn = ""
-            if dqn is not None:
-                vs_dqn = f"; DQN: {dqn['failures_per_1000']:.1f}"
-                if dqn["failures_per_1000"] > 0:
-                    vs_dqn += (
-                        f" (the cv rule has {100 * left / dqn['failures_per_1000']:.0f} % of them)"
-                    )
-            if base == 0:
-                text = "the `mean` policy has none to remove"
-                if left > 0:
-                    text += f", and the cv rule adds {left:.1f}: **not most**"
-                    verdicts.append(False)
-                else:
-                    nothing += 1
-            else:
-                removed = 1.0 - left / base
-                holds = removed > MOST
-                verdicts.append(holds)
-                text = (
-                    f"the cv rule {'removes' if removed >= 0 else 'adds'} "
-                    f"{100 * abs(removed):.0f} % of them: "
-                    + ("**most**" if holds else "**not most**")
-                )
-            lines.append(
-                f"- {env} `{variant}` ({_seeds(rule['seeds'])}): `mean` {base:.1f}, `cv` "
-                f"{left:.1f}{vs_dqn}; {text}."
-            )
+        lines += _throughout(frame, env, threshold)
+        nothing += _removals(frame, env, cv, lines, verdicts)
     what = "the cv rule removes most of the `mean` policy's collisions in each variant"
     lines += ["", _verdict(verdicts, what, nothing), ""]
+    return lines
+
+
+def _throughout(frame: pd.DataFrame, env: str, threshold: float) -> list[str]:
+    """A flag where the cv rule at ``threshold`` falls back in most in-distribution episodes.
+
+    There the rule is the fallback driver almost throughout, so what it does out of
+    distribution measures the fallback, not a detection of the unfamiliar.
+    """
+    rule = summary(frame, env, TRAIN_VARIANT, cv_label(threshold))
+    share = rule.get("episodes_with_fallback", math.nan) if rule else math.nan
+    if not (np.isfinite(share) and share >= FALLBACK_THROUGHOUT):
+        return []
+    return [
+        f"- {env}: at {threshold:g} the cv rule falls back in {100 * share:.0f} % of the "
+        f"in-distribution episodes ({rule['fallbacks_per_episode']:.1f} decisions per "  # type: ignore[index]
+        "episode): it drives as the fallback almost throughout, so its figures below are "
+        "the fallback's, not a detection of the unfamiliar."
+    ]
+
+
+def _removals(
+    frame: pd.DataFrame, env: str, cv: str, lines: list[str], verdicts: list[bool]
+) -> int:
+    """Claim 2's line per variant of ``env`` for the rule ``cv``; the variants without any."""
+    nothing = 0
+    for variant in VARIANTS[env][1:]:
+        mean = summary(frame, env, variant, "mean")
+        rule = summary(frame, env, variant, cv)
+        dqn = summary(frame, env, variant, "dqn")
+        if mean is None or rule is None:
+            lines.append(f"- {env} `{variant}`: pending (no evaluated ensemble model).")
+            continue
+        base, left = mean["failures_per_1000"], rule["failures_per_1000"]
+        vs_dqn = ""
+        if dqn is not None:
+            vs_dqn = f"; DQN: {dqn['failures_per_1000']:.1f}"
+            if dqn["failures_per_1000"] > 0:
+                vs_dqn += (
+                    f" (the cv rule has {100 * left / dqn['failures_per_1000']:.0f} % of them)"
+                )
+        if base == 0:
+            text = "the `mean` policy has none to remove"
+            if left > 0:
+                text += f", and the cv rule adds {left:.1f}: **not most**"
+                verdicts.append(False)
+            else:
+                nothing += 1
+        else:
+            removed = 1.0 - left / base
+            holds = removed > MOST
+            verdicts.append(holds)
+            text = (
+                f"the cv rule {'removes' if removed >= 0 else 'adds'} "
+                f"{100 * abs(removed):.0f} % of them: " + ("**most**" if holds else "**not most**")
+            )
+        lines.append(
+            f"- {env} `{variant}` ({_seeds(rule['seeds'])}): `mean` {base:.1f}, `cv` "
+            f"{left:.1f}{vs_dqn}; {text}."
+        )
+    return nothing
+
+
+def working_threshold(frame: pd.DataFrame, env: str, thresholds: Sequence[float]) -> float | None:
+    """The smallest threshold at which the cv rule keeps the `mean` policy's driving.
+
+    Chosen on the in-distribution rows alone: collision-free at most ``MATCH_CF`` below the
+    `mean` policy's and p̃ at most ``KEEP_PI`` (relative) below it. None if no threshold of
+    ``thresholds`` with evaluated rows does.
+    """
+    mean = summary(frame, env, TRAIN_VARIANT, "mean")
+    if mean is None:
+        return None
+    for t in sorted(thresholds):
+        rule = summary(frame, env, TRAIN_VARIANT, cv_label(t))
+        if rule is None:
+            continue
+        if (
+            rule["collision_free"] >= mean["collision_free"] - MATCH_CF
+            and rule["performance_index"] >= (1.0 - KEEP_PI) * mean["performance_index"]
+        ):
+            return t
+    return None
+
+
+def working_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str]:
+    """Claim 2 again, at each case's :func:`working_threshold`: Markdown lines."""
+    lines = [
+        "### 3. At a threshold that keeps the in-distribution driving",
+        "",
+        "A threshold is a property of the reward scale and the networks. Here, per case, the "
+        "smallest threshold of the sweep at which the cv rule keeps the `mean` policy's "
+        f"in-distribution result (collision-free within {100 * MATCH_CF:g} percentage point, "
+        f"p̃ within {100 * KEEP_PI:g} %) is chosen from the in-distribution rows alone, and "
+        "the variants outside it are read at that threshold.",
+        "",
+    ]
+    verdicts: list[bool] = []
+    nothing = 0
+    for env in CASES:
+        t = working_threshold(frame, env, thresholds)
+        if t is None:
+            lines.append(f"- {env}: no threshold of the sweep keeps it (or none evaluated).")
+            continue
+        rule = summary(frame, env, TRAIN_VARIANT, cv_label(t))
+        mean = summary(frame, env, TRAIN_VARIANT, "mean")
+        assert rule is not None and mean is not None
+        lines.append(
+            f"- {env}: threshold {t:g}; in distribution the cv rule is collision-free in "
+            f"{_pct(rule['collision_free'])} % at p̃ {rule['performance_index']:.3f} "
+            f"({rule.get('fallbacks_per_episode', math.nan):.2f} fallbacks per episode), the "
+            f"`mean` policy in {_pct(mean['collision_free'])} % at "
+            f"{mean['performance_index']:.3f}."
+        )
+        nothing += _removals(frame, env, cv_label(t), lines, verdicts)
+    what = "at a threshold that keeps the in-distribution driving, the cv rule removes most"
+    lines += ["", _verdict(verdicts, what + " of the `mean` policy's collisions", nothing), ""]
     return lines
 
 
@@ -836,6 +924,7 @@ def render_md(
             "",
         ]
     lines += ["## The author's claims, as found", "", *claims(frame, threshold)]
+    lines += working_claims(frame, thresholds)
     policies = [("dqn", "off"), ("mean", "off"), (cv, "off")]
     lines += ["## In distribution", ""]
     for env in CASES:
@@ -888,11 +977,17 @@ def render_md(
             else "ends without a collision"
         )
         lines += [
-            f"Model `{trace['model']}`, cv rule at {threshold:g}. The episode is the evaluation "
+            f"Model `{trace['model']}`, cv rule at {trace.get('threshold', threshold):g}"
+            + (
+                " (the highway's working threshold, claim 3)"
+                if not math.isclose(trace.get("threshold", threshold), threshold)
+                else ""
+            )
+            + ". The episode is the evaluation "
             f"episode of seed {trace['seed']}, of the first {trace['search']} evaluation "
             f"episodes {trace['why']} (the `mean` policy "
             f"{'crashes' if trace['mean_crashed'] else 'does not crash'} in it). The cv rule "
-            "falls back at {int(trace['fallback'].sum())} of "
+            f"falls back at {int(trace['fallback'].sum())} of "
             f"{len(trace['cv'])} decisions and {end} after {trace['distance']:.0f} m. The "
             "distance to the stopped car is bumper to bumper along the road, as the scenario "
             "generator measures it.",
@@ -1013,9 +1108,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(
             f"c_v figure: searching {search} standstill episodes of {highway[0]}", file=sys.stderr
         )
-        trace = standstill_trace(highway[0], args.threshold, search)
+        # At the author's threshold the rule may fall back from the first decision on; the
+        # working threshold shows when the spread rises as the stopped car comes near.
+        trace_t = working_threshold(frame, "highway", thresholds) or args.threshold
+        trace = standstill_trace(highway[0], trace_t, search)
+        trace["threshold"] = trace_t
         path = fig_dir / "cv_standstill.png"
-        trace_figure(trace, args.threshold, path)
+        trace_figure(trace, trace_t, path)
         figures["trace"] = (
             str(path.relative_to(md_path.parent))
             if path.is_relative_to(md_path.parent)

@@ -238,3 +238,31 @@ def test_the_equal_steps_table_sets_the_ensemble_against_dqn_at_its_length(
     dqn_cell = "90.0 ± 14.1 % / 1.050 ± 0.071 (2 seeds)"
     assert rows == [f"| overtake | 0 | 100,000 | 90.0 % / 1.050 | {dqn_cell} |"]
     assert er.equal_steps_lines({"overtake": {0: None}}, {"overtake": dqn}) == []
+
+
+def test_the_working_threshold_is_chosen_in_distribution_and_read_outside_it() -> None:
+    # The author's threshold falls back throughout; 0.1 keeps the driving; 0.2 as well.
+    rows = [
+        _row("highway", "train", "mean", 0, 1.0, 1.10),
+        _row("highway", "train", "cv", 0, 1.0, 0.87, episodes_with_fallback=1.0,
+             fallbacks_per_episode=44.0),
+        _row("highway", "train", "cv0.05", 0, 1.0, 0.90),
+        _row("highway", "train", "cv0.1", 0, 1.0, 1.095, fallbacks_per_episode=0.7),
+        _row("highway", "train", "cv0.2", 0, 1.0, 1.10),
+        _row("highway", "standstill", "mean", 0, 0.95, 5.0),
+        _row("highway", "standstill", "cv", 0, 1.0, 0.1),
+        _row("highway", "standstill", "cv0.1", 0, 0.995, 5.8),
+        # An outside-variant row may not sway the choice: 0.05 is best there, yet unchosen.
+        _row("highway", "standstill", "cv0.05", 0, 1.0, 9.0),
+    ]  # fmt: skip
+    frame = er.numeric(pd.DataFrame(rows))
+    assert er.working_threshold(frame, "highway", [0.02, 0.05, 0.1, 0.2]) == 0.1
+    assert er.working_threshold(frame, "highway", [0.02, 0.05]) is None
+    assert er.working_threshold(frame, "overtake", [0.1]) is None
+    text = "\n".join(er.working_claims(frame, [0.02, 0.05, 0.1, 0.2]))
+    assert "- highway: threshold 0.1;" in text
+    assert "`mean` 50.0, `cv` 5.0" in text and "removes 90 % of them: **most**" in text
+    assert "overtake: no threshold of the sweep keeps it" in text
+    # At the author's threshold the rule is flagged as the fallback driving throughout.
+    flagged = "\n".join(er.claims(frame, er.THRESHOLD))
+    assert "highway: at 0.02 the cv rule falls back in 100 % of the in-distribution" in flagged
