@@ -91,6 +91,7 @@ POLICY_NAMES = {
     ("dqn", "on"): "DQN + shield",
     ("mean", "off"): "ensemble mean",
     ("cv", "off"): "ensemble cv",
+    ("mean", "on"): "ensemble mean + shield",
 }
 """Table names of the compared policies, by (label, safety)."""
 
@@ -207,7 +208,12 @@ def cv_label(threshold: float) -> str:
 def policy_jobs(
     ensembles: dict[str, dict[int, Path | None]], dqn: dict[str, list[Path]], threshold: float
 ) -> list[ood.Job]:
-    """The main tables' evaluations: DQN under each safety mode, the ensemble's two rules."""
+    """The main tables' evaluations: DQN under each safety mode, the ensemble's two rules.
+
+    And the ensemble's mean-Q policy under the lookahead shield (``safety=on``), which
+    composes with any policy that has Q-values: where the c_v rule cannot see a danger, the
+    shield may still refuse it.
+    """
     out = []
     for env in CASES:
         for variant in VARIANTS[env]:
@@ -226,6 +232,18 @@ def policy_jobs(
                     out.append(
                         ood.Job(env, variant, label, GROUP, f"seed{seed}", "off", str(model), extra)
                     )
+                out.append(
+                    ood.Job(
+                        env,
+                        variant,
+                        "mean",
+                        GROUP,
+                        f"seed{seed}",
+                        "on",
+                        str(model),
+                        ("uncertainty=mean",),
+                    )
+                )
     return out
 
 
@@ -909,7 +927,8 @@ def render_md(
         "row), through the evaluate command's code: `mean` is `uncertainty=mean`, `cv` is "
         f"`uncertainty=cv threshold={threshold:g}` (the author's threshold) with its IDM "
         "fallback, `DQN + rules` and `DQN + shield` are the DQN models under `safety=rules` "
-        "and `safety=on`. Figures are means ± standard deviations over the training seeds; "
+        "and `safety=on`, `ensemble mean + shield` the `mean` policy under `safety=on`. "
+        "Figures are means ± standard deviations over the training seeds; "
         "collisions per 1,000 episodes count the episodes that end in a collision or off the "
         "road, averaged over seeds. A fallback is a decision with no action under the "
         "threshold; `largest c_v` is the largest c_v of the highest-mean action in an episode "
@@ -925,13 +944,20 @@ def render_md(
         ]
     lines += ["## The author's claims, as found", "", *claims(frame, threshold)]
     lines += working_claims(frame, thresholds)
-    policies = [("dqn", "off"), ("mean", "off"), (cv, "off")]
+    policies = [("dqn", "off"), ("dqn", "on"), ("mean", "off"), (cv, "off"), ("mean", "on")]
     lines += ["## In distribution", ""]
     for env in CASES:
         lines += [f"### {env}", "", policy_table(frame, env, TRAIN_VARIANT, policies), ""]
     lines += list(equal_steps)
     lines += ["## Out of distribution", ""]
-    ood_policies = [("dqn", "off"), ("dqn", "rules"), ("dqn", "on"), ("mean", "off"), (cv, "off")]
+    ood_policies = [
+        ("dqn", "off"),
+        ("dqn", "rules"),
+        ("dqn", "on"),
+        ("mean", "off"),
+        (cv, "off"),
+        ("mean", "on"),
+    ]
     for env in CASES:
         for variant in VARIANTS[env][1:]:
             what = VARIANT_DEFS[variant].summary

@@ -178,8 +178,11 @@ def test_the_report_evaluates_what_exists_and_a_rerun_only_what_is_missing(
     er.main(args)
     err = capsys.readouterr().err
     # Progress: what, rows done / total, elapsed; the DQN rows are not evaluated.
-    assert "policies: 6 evaluations to run" in err
-    assert "policies [6/6] highway/fast_cars cv agent2-cnn seed0" in err and " s)" in err
+    assert "policies: 9 evaluations to run" in err
+    assert "policies [8/9] highway/fast_cars cv agent2-cnn seed0" in err and " s)" in err
+    # The mean-Q policy under the shield, on every variant, in its own table row.
+    assert "policies [9/9] highway/fast_cars mean agent2-cnn seed0 safety=on" in err
+    assert "| ensemble mean + shield |" in out.with_suffix(".md").read_text()
     frame = pd.read_csv(out.with_suffix(".csv"), keep_default_na=False)
     done = frame[frame["status"] == "done"]
     cv = done[(done["label"] == "cv") & (done["variant"] == "train")].iloc[0]
