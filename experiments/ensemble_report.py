@@ -35,7 +35,6 @@ and the figures again from ``<out>.csv``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shlex
 import sys
@@ -46,7 +45,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from experiments import ood
+from experiments import ood, run_dirs
 from experiments.ensemble_cv_trend import RecordingPolicy
 from experiments.figures import pyplot
 from truck_lanes.agents import EnsembleDQN, UncertaintyPolicy, read_model_env_spec
@@ -114,28 +113,27 @@ def ensemble_models(root: Path, env: str, seeds: Iterable[int]) -> dict[int, Pat
 
 def training_steps(model: Path) -> int | None:
     """The steps the run of ``model`` trained for (its ``run.json``), or None if unknown."""
-    run = model.parent / "run.json"
-    if not run.is_file():
-        return None
-    done = json.loads(run.read_text(encoding="utf-8")).get("done_timesteps")
+    record = run_dirs.read_run_json(model.parent)
+    done = None if record is None else record.get("done_timesteps")
     return None if done is None else int(done)
 
 
 def training_text(ensembles: dict[str, dict[int, Path | None]]) -> str:
     """The report's statement of how long each ensemble run in it trained."""
-    parts = []
-    for env, models in ensembles.items():
-        for seed, model in models.items():
-            if model is None:
-                continue
-            steps = training_steps(model)
-            parts.append(f"{env} seed {seed} {'?' if steps is None else f'{steps:,}'}")
-    if not parts:
+    steps = {
+        (env, seed): training_steps(model)
+        for env, models in ensembles.items()
+        for seed, model in models.items()
+        if model is not None
+    }
+    if not steps:
         return ""
-    lengths = {p.rsplit(" ", 1)[1] for p in parts}
+    parts = [
+        f"{env} seed {seed} {'?' if n is None else f'{n:,}'}" for (env, seed), n in steps.items()
+    ]
     note = (
         ""
-        if lengths == {f"{PAPER_STEPS:,}"}
+        if set(steps.values()) == {PAPER_STEPS}
         else f" **Shorter than the paper's {PAPER_STEPS:,} steps where less.**"
     )
     return f"Training steps of the ensemble runs: {'; '.join(parts)}.{note}"
@@ -225,25 +223,14 @@ def policy_jobs(
             for seed, model in ensembles.get(env, {}).items():
                 if model is None:
                     continue
-                for label, extra in (
-                    ("mean", ("uncertainty=mean",)),
-                    (cv_label(threshold), ("uncertainty=cv", f"threshold={threshold:g}")),
+                for label, mode, extra in (
+                    ("mean", "off", ("uncertainty=mean",)),
+                    (cv_label(threshold), "off", ("uncertainty=cv", f"threshold={threshold:g}")),
+                    ("mean", "on", ("uncertainty=mean",)),
                 ):
                     out.append(
-                        ood.Job(env, variant, label, GROUP, f"seed{seed}", "off", str(model), extra)
+                        ood.Job(env, variant, label, GROUP, f"seed{seed}", mode, str(model), extra)
                     )
-                out.append(
-                    ood.Job(
-                        env,
-                        variant,
-                        "mean",
-                        GROUP,
-                        f"seed{seed}",
-                        "on",
-                        str(model),
-                        ("uncertainty=mean",),
-                    )
-                )
     return out
 
 
@@ -441,6 +428,7 @@ def standstill_trace(path: Path, threshold: float, search: int = SEARCH_EPISODES
         "distance": float(info["distance"]),
         "mean_crashed": bool(crash_mean[index]),
         "search": search,
+        "threshold": threshold,
     }
 
 
@@ -593,12 +581,14 @@ def _throughout(frame: pd.DataFrame, env: str, threshold: float) -> list[str]:
     distribution measures the fallback, not a detection of the unfamiliar.
     """
     rule = summary(frame, env, TRAIN_VARIANT, cv_label(threshold))
-    share = rule.get("episodes_with_fallback", math.nan) if rule else math.nan
+    if rule is None:
+        return []
+    share = rule.get("episodes_with_fallback", math.nan)
     if not (np.isfinite(share) and share >= FALLBACK_THROUGHOUT):
         return []
     return [
         f"- {env}: at {threshold:g} the cv rule falls back in {100 * share:.0f} % of the "
-        f"in-distribution episodes ({rule['fallbacks_per_episode']:.1f} decisions per "  # type: ignore[index]
+        f"in-distribution episodes ({rule['fallbacks_per_episode']:.1f} decisions per "
         "episode): it drives as the fallback almost throughout, so its figures below are "
         "the fallback's, not a detection of the unfamiliar."
     ]
@@ -1003,10 +993,10 @@ def render_md(
             else "ends without a collision"
         )
         lines += [
-            f"Model `{trace['model']}`, cv rule at {trace.get('threshold', threshold):g}"
+            f"Model `{trace['model']}`, cv rule at {trace['threshold']:g}"
             + (
                 " (the highway's working threshold, claim 3)"
-                if not math.isclose(trace.get("threshold", threshold), threshold)
+                if not math.isclose(trace["threshold"], threshold)
                 else ""
             )
             + ". The episode is the evaluation "
@@ -1138,7 +1128,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         # working threshold shows when the spread rises as the stopped car comes near.
         trace_t = working_threshold(frame, "highway", thresholds) or args.threshold
         trace = standstill_trace(highway[0], trace_t, search)
-        trace["threshold"] = trace_t
         path = fig_dir / "cv_standstill.png"
         trace_figure(trace, trace_t, path)
         figures["trace"] = (

@@ -212,7 +212,8 @@ def test_the_report_states_each_runs_training_length(tmp_path: Path) -> None:
     short, full = tmp_path / "a" / "final_model.zip", tmp_path / "b" / "final_model.zip"
     for model, steps in ((short, 1_000_000), (full, er.PAPER_STEPS)):
         model.parent.mkdir()
-        (model.parent / "run.json").write_text(json.dumps({"done_timesteps": steps}))
+        record = {"scenario": "highway", "agent": "agent2", "net": "cnn", "seed": 0}
+        (model.parent / "run.json").write_text(json.dumps({**record, "done_timesteps": steps}))
     text = er.training_text({"highway": {0: short, 1: None}, "overtake": {0: full}})
     assert text.startswith("Training steps of the ensemble runs: highway seed 0 1,000,000; ")
     assert "overtake seed 0 2,000,000" in text and "seed 1" not in text
