@@ -250,3 +250,38 @@ def test_cli_writes_gif_in_callers_folder(tmp_path):
     assert iio.imread(tmp_path / "ep.gif", index=None).shape[0] == n_frames
     # No Hydra run folder, .hydra/ or log file next to the output.
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.gif"]
+
+
+def test_a_shielded_episode_says_what_the_shield_did_at_each_decision():
+    from collections import Counter
+
+    from truck_lanes.envs.policies import make_policy
+    from truck_lanes.envs.safety import SafetyLayer
+    from truck_lanes.render import record_episode
+
+    # Random Agent2 actions when overtaking: pull-outs into the oncoming lane that the
+    # shield must refuse.
+    policy = SafetyLayer(make_policy("random", "overtake", "agent2", seed=2), mode="on")
+    _, summary = record_episode("overtake", policy, seed=5, max_steps=25)
+    done = [info["safety"] for info in summary.infos]
+    kinds = Counter(d["intervention"] for d in done if d["intervention"])
+    assert kinds["replaced"] >= 1
+    assert summary.interventions == {"replaced": kinds["replaced"], "no_safe": kinds["no_safe"]}
+    assert done[-1]["counts"] == summary.interventions
+    for d in done:
+        if d["intervention"] == "":
+            assert d["action"] == d["wanted"]
+        elif d["intervention"] == "replaced":
+            assert d["action"] != d["wanted"]
+
+
+def test_render_refuses_a_bad_safety_value_before_simulating(tmp_path):
+    from truck_lanes.render import RenderConfig, render
+    from truck_lanes.sim.validation import ParamError
+
+    out = tmp_path / "ep.gif"
+    with pytest.raises(ParamError, match=r"safety='shield'.*off, rules, on"):
+        render(RenderConfig(safety="shield", out=str(out)))
+    with pytest.raises(UserError, match="safety=on is not available for env=crossing"):
+        render(RenderConfig(env="crossing", policy="scripted", safety="on", out=str(out)))
+    assert not out.exists()

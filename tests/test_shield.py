@@ -224,6 +224,7 @@ def test_wrapper_in_shield_mode_reports_in_info_and_bad_modes_are_named() -> Non
     _, _, terminated, _, info = env.step(LEFT)
     assert not terminated
     assert info["safety"]["intervention"] == "replaced" and info["safety"]["action"] == KEEP
+    assert info["safety"]["wanted"] == LEFT
     env.q_values = lambda obs: np.array([0.0, 0.0, 0.0, 1.0, 2.0, 0.0])
     env.unwrapped.sim.load(0, scene([], ego_lane=2))  # type: ignore[attr-defined]
     _, _, _, _, info = env.step(LEFT)

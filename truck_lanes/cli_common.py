@@ -27,6 +27,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from truck_lanes.envs import SCENARIOS
 from truck_lanes.envs.policies import SCRIPTED, Policy, make_policy
+from truck_lanes.envs.safety import MODES
 from truck_lanes.envs.truck_env import VARIANTS
 from truck_lanes.sim.validation import MissingFileError, ParamError, UserError, check_choice
 
@@ -79,6 +80,21 @@ def check_variant(scenario: str, variant: str) -> None:
         raise ParamError(
             f"variant={variant!r} is not allowed for env={scenario}: choose one of "
             f"{', '.join(VARIANTS[scenario])}"
+        )
+
+
+def check_safety(scenario: str, safety: str) -> None:
+    """Refuse a ``safety=`` value that is unknown, or that the scenario has no layer for.
+
+    Raises:
+        ParamError: an unknown value, naming the allowed ones.
+        UserError: a layer at the crossing.
+    """
+    check_choice("safety", safety, MODES)
+    if safety != "off" and scenario == "crossing":
+        raise UserError(
+            f"safety={safety} is not available for env=crossing: the safety layer's checks are "
+            "the highway's and the overtaking case's (docs/safety.md); use safety=off"
         )
 
 

@@ -40,6 +40,7 @@ from truck_lanes.cli_common import (
     announce_compile,
     build_policy,
     check_env_name,
+    check_safety,
     check_variant,
     check_writable_file,
     is_model_path,
@@ -49,10 +50,10 @@ from truck_lanes.cli_common import (
     resolve_env,
 )
 from truck_lanes.envs.evaluation import EVAL_SEED_BASE, PI_HIST_EDGES, EvalResult, evaluate
-from truck_lanes.envs.safety import MODES, SafetyLayer
+from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.envs.truck_env import make_sim_params
 from truck_lanes.sim.params import TRAIN_VARIANT
-from truck_lanes.sim.validation import ParamError, check_choice, check_range
+from truck_lanes.sim.validation import ParamError, check_range
 
 __all__ = ["EvaluateConfig", "main", "output_paths", "run"]
 
@@ -162,18 +163,13 @@ def run(cfg: EvaluateConfig | DictConfig) -> EvalResult:
     check_env_name(cfg.env)
     check_range(cfg.n_episodes >= 1, "n_episodes", ">= 1", cfg.n_episodes)
     check_range(cfg.seed_base >= 0, "seed_base", ">= 0 (gymnasium's seeds)", cfg.seed_base)
-    check_choice("safety", cfg.safety, MODES)
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     check_variant(scenario, cfg.variant)
+    check_safety(scenario, cfg.safety)
     params = make_sim_params(scenario, sim, cfg.variant)
     policy = build_policy(
         cfg.policy, scenario, cfg.agent, uncertainty=cfg.uncertainty, threshold=cfg.threshold
     )
-    if cfg.safety != "off" and scenario == "crossing":
-        raise UserError(
-            "safety=on is not available for env=crossing: the safety layer's checks are the "
-            "highway's and the overtaking case's (docs/safety.md)"
-        )
     rule_policy = policy
     if cfg.out is None:
         out = Path(cfg.out_dir)

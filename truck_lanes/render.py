@@ -31,6 +31,7 @@ from truck_lanes.cli_common import (
     announce_compile,
     build_policy,
     check_env_name,
+    check_safety,
     check_variant,
     check_writable_file,
     quiet_cli,
@@ -38,8 +39,9 @@ from truck_lanes.cli_common import (
     quiet_hydra,
     resolve_env,
 )
-from truck_lanes.envs import ENV_IDS, SCENARIOS
+from truck_lanes.envs import ACTION_NAMES, ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
+from truck_lanes.envs.safety import KINDS, SafetyLayer
 from truck_lanes.sim.params import TRAIN_VARIANT
 from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
@@ -72,6 +74,9 @@ class RenderConfig:
     force: bool = False
     """Overwrite an existing ``out``, and render even when env/sim change what the model
     sees (its observation)."""
+    safety: str = "off"
+    """The safety layer under the policy (docs/safety.md): ``off``, ``on`` (the lookahead
+    shield) or ``rules`` (the rule layer); each step's ``info["safety"]`` says what it did."""
     uncertainty: str | None = None
     """An ensemble model's rule: ``mean`` or ``cv`` (docs/ensemble.md); default: mean Q."""
     threshold: float = 0.02
@@ -84,6 +89,8 @@ class RenderConfig:
 class EpisodeSummary:
     """What :func:`record_episode` reports about the episode it rendered."""
 
+    agent: str
+    """The action space: ``agent1`` or ``agent2`` (names in ``ACTION_NAMES``)."""
     steps: int
     """Decisions taken [-]."""
     distance: float
@@ -96,7 +103,12 @@ class EpisodeSummary:
     """Whether the episode ended by a lane change off the road."""
     infos: tuple[dict[str, Any], ...] = ()
     """The env's ``info`` of each step; with an ensemble's rule, plus ``cv`` (c_v of the
-    executed action) and ``fallback`` (whether the decision fell back)."""
+    executed action) and ``fallback`` (whether the decision fell back); under a safety
+    layer, plus ``safety`` as :class:`~truck_lanes.envs.safety.SafetyWrapper` gives it
+    (``wanted`` by the policy, ``action`` executed, ``intervention`` kind or ``""``, this
+    episode's ``counts``)."""
+    interventions: dict[str, int] = field(default_factory=dict)
+    """Under a safety layer: the episode's interventions by kind; else empty."""
 
 
 def record_episode(
@@ -140,9 +152,24 @@ def record_episode(
         frames = [env.render()]
         steps, done = 0, False
         infos: list[dict[str, Any]] = []
+        layer = policy if isinstance(policy, SafetyLayer) else None
+        counts = dict.fromkeys(KINDS[layer.mode], 0) if layer is not None else {}
         while not done and (max_steps is None or steps < max_steps):
             action = policy.act(obs[None], bsim, rows)
             obs, _, terminated, truncated, info = env.step(int(action[0]))
+            if layer is not None:
+                kind = layer.last_kinds[0]
+                if kind:
+                    counts[kind] += 1
+                info = {
+                    **info,
+                    "safety": {
+                        "wanted": int(layer.last_wanted[0]),
+                        "action": int(action[0]),
+                        "intervention": kind,
+                        "counts": dict(counts),
+                    },
+                }
             last_cv = getattr(policy, "last_cv", None)
             if last_cv is not None:
                 info = {
@@ -157,12 +184,14 @@ def record_episode(
     finally:
         env.close()
     summary = EpisodeSummary(
+        agent=policy.agent,
         steps=steps,
         distance=float(info["distance"]),
         mean_speed=float(info["mean_speed"]),
         collision=bool(info["collision"]),
         off_road=bool(info["off_road"]),
         infos=tuple(infos),
+        interventions=counts,
     )
     return frames, summary  # type: ignore[return-value]
 
@@ -249,6 +278,7 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
     )
     scenario, sim = resolve_env(cfg.policy, cfg.env, cfg.agent, cfg.sim, cfg.force)
     check_variant(scenario, cfg.variant)
+    check_safety(scenario, cfg.safety)
     policy = build_policy(
         cfg.policy,
         scenario,
@@ -257,6 +287,8 @@ def render(cfg: RenderConfig) -> tuple[Path, EpisodeSummary]:
         uncertainty=cfg.uncertainty,
         threshold=cfg.threshold,
     )
+    if cfg.safety != "off":
+        policy = SafetyLayer(policy, mode=cfg.safety)
     announce_compile()
     frames, summary = record_episode(
         scenario, policy, seed=cfg.seed, max_steps=cfg.max_steps, sim=sim, variant=cfg.variant
@@ -271,6 +303,17 @@ def _main(cfg: RenderConfig) -> None:
         f"steps, distance {s.distance:.1f} m, mean speed {s.mean_speed:.2f} m/s, "
         f"collision {s.collision}" + (", off road" if s.off_road else "")
     )
+    if cfg.safety != "off":
+        counts = ", ".join(f"{k} {n}" for k, n in s.interventions.items())
+        print(f"safety={cfg.safety} interventions: {counts}")
+        names = ACTION_NAMES[s.agent]
+        for step, info in enumerate(s.infos, start=1):
+            done = info["safety"]
+            if done["intervention"]:
+                print(
+                    f"  decision {step}: {done['intervention']}, {names[done['wanted']]} -> "
+                    f"{names[done['action']]}"
+                )
 
 
 main = quiet_cli("render", RenderConfig, _main, __doc__)

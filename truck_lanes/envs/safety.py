@@ -440,6 +440,10 @@ class SafetyLayer:
     Attributes:
         interventions: counts by kind and simulator row; reset whenever a new simulator
             (a new batch of episodes) is seen.
+        last_wanted: the wrapped policy's actions of the last :meth:`act`.
+        last_kinds: the kind of intervention of each row of the last :meth:`act` (a kind
+            of ``KINDS[mode]``, or ``""`` where the action passed), as the ``intervention``
+            of :class:`SafetyWrapper`'s ``info["safety"]``.
     """
 
     def __init__(
@@ -454,6 +458,8 @@ class SafetyLayer:
         self.interventions = InterventionCounter(KINDS[mode])
         self.shield = LookaheadShield(self.agent, self.params)
         self._sim: BatchedSim | None = None
+        self.last_wanted = np.zeros(0, dtype=np.int64)
+        self.last_kinds: tuple[str, ...] = ()
 
     def act(self, obs: np.ndarray, sim: BatchedSim, rows: np.ndarray) -> np.ndarray:
         """The wrapped policy's actions, with the unsafe ones replaced."""
@@ -461,6 +467,7 @@ class SafetyLayer:
             self._sim = sim
             self.interventions.reset(sim.batch_size)
         actions = self.policy.act(obs, sim, rows)
+        self.last_wanted = np.asarray(actions)
         if self.mode == "rules":
             safe, verdict = safe_actions(self.agent, actions, sim, rows, self.params)
         else:
@@ -468,13 +475,16 @@ class SafetyLayer:
             q = None if q_fn is None else (lambda idx: q_fn(obs[idx]))
             safe, verdict = shield_actions(self.shield, actions, sim, rows, q)
         self.interventions.add(rows, verdict)
+        kinds = ("", *KINDS[self.mode])
+        self.last_kinds = tuple(kinds[int(v)] for v in verdict)
         return safe
 
 
 class SafetyWrapper(gym.Wrapper[np.ndarray, np.int64, np.ndarray, np.int64]):
     """A layer under a Truck* env: each action is checked before it is executed.
 
-    ``info["safety"]`` after each step holds ``action`` (the executed action),
+    ``info["safety"]`` after each step holds ``wanted`` (the action asked for), ``action``
+    (the executed action),
     ``intervention`` (a kind of the mode's kinds, :data:`KINDS`, or ``""``) and ``counts``
     (this episode's interventions by kind). The learner's replay stores the executed action
     (:class:`~truck_lanes.agents.dqn.DoubleDQN` reads ``info["safety"]["action"]``), so each
@@ -547,6 +557,7 @@ class SafetyWrapper(gym.Wrapper[np.ndarray, np.int64, np.ndarray, np.int64]):
         obs_next, reward, terminated, truncated, info = self.env.step(safe[0])
         self._obs = obs_next
         info["safety"] = {
+            "wanted": int(wanted[0]),
             "action": int(safe[0]),
             "intervention": kind,
             "counts": dict(self._counts),
