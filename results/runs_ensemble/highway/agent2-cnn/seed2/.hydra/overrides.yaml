@@ -1,0 +1,5 @@
+- algo=ensemble
+- agent=agent2
+- net=cnn
+- env=highway
+- seed=2

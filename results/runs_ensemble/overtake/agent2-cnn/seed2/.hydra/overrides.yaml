@@ -1,0 +1,5 @@
+- algo=ensemble
+- agent=agent2
+- net=cnn
+- env=overtake
+- seed=2
