@@ -41,7 +41,7 @@ from truck_lanes.cli_common import (
 )
 from truck_lanes.envs import ACTION_NAMES, ENV_IDS, SCENARIOS
 from truck_lanes.envs.policies import Policy
-from truck_lanes.envs.safety import KINDS, SafetyLayer
+from truck_lanes.envs.safety import SafetyLayer
 from truck_lanes.sim.params import TRAIN_VARIANT
 from truck_lanes.sim.validation import ParamError, check_choice, check_range
 
@@ -153,21 +153,20 @@ def record_episode(
         steps, done = 0, False
         infos: list[dict[str, Any]] = []
         layer = policy if isinstance(policy, SafetyLayer) else None
-        counts = dict.fromkeys(KINDS[layer.mode], 0) if layer is not None else {}
+        counts: dict[str, int] = {}
         while not done and (max_steps is None or steps < max_steps):
             action = policy.act(obs[None], bsim, rows)
             obs, _, terminated, truncated, info = env.step(int(action[0]))
             if layer is not None:
-                kind = layer.last_kinds[0]
-                if kind:
-                    counts[kind] += 1
+                # The layer's counts restart with each simulator: this episode's alone.
+                counts = {k: int(c[0]) for k, c in layer.interventions.counts.items()}
                 info = {
                     **info,
                     "safety": {
                         "wanted": int(layer.last_wanted[0]),
                         "action": int(action[0]),
-                        "intervention": kind,
-                        "counts": dict(counts),
+                        "intervention": layer.last_kinds[0],
+                        "counts": counts,
                     },
                 }
             last_cv = getattr(policy, "last_cv", None)
@@ -308,11 +307,11 @@ def _main(cfg: RenderConfig) -> None:
         print(f"safety={cfg.safety} interventions: {counts}")
         names = ACTION_NAMES[s.agent]
         for step, info in enumerate(s.infos, start=1):
-            done = info["safety"]
-            if done["intervention"]:
+            layer = info["safety"]
+            if layer["intervention"]:
                 print(
-                    f"  decision {step}: {done['intervention']}, {names[done['wanted']]} -> "
-                    f"{names[done['action']]}"
+                    f"  decision {step}: {layer['intervention']}, {names[layer['wanted']]} -> "
+                    f"{names[layer['action']]}"
                 )
 
 

@@ -420,6 +420,12 @@ class InterventionCounter:
         return {k: float(np.mean(c)) if c.size else 0.0 for k, c in self.counts.items()}
 
 
+def intervention_kinds(mode: str, verdict: np.ndarray) -> tuple[str, ...]:
+    """The kind of intervention of each verdict code of ``mode`` (``""`` where it passed)."""
+    kinds = ("", *KINDS[mode])
+    return tuple(kinds[int(v)] for v in verdict)
+
+
 def _check_mode(mode: str) -> None:
     if mode not in ("rules", "on"):
         raise ParamError(f"safety={mode!r} is not allowed for a layer: choose one of rules, on")
@@ -475,8 +481,7 @@ class SafetyLayer:
             q = None if q_fn is None else (lambda idx: q_fn(obs[idx]))
             safe, verdict = shield_actions(self.shield, actions, sim, rows, q)
         self.interventions.add(rows, verdict)
-        kinds = ("", *KINDS[self.mode])
-        self.last_kinds = tuple(kinds[int(v)] for v in verdict)
+        self.last_kinds = intervention_kinds(self.mode, verdict)
         return safe
 
 
@@ -551,7 +556,7 @@ class SafetyWrapper(gym.Wrapper[np.ndarray, np.int64, np.ndarray, np.int64]):
             if q_fn is not None and obs is not None:
                 q = lambda idx: np.asarray(q_fn(obs))[None, :]  # noqa: E731
             safe, verdict = shield_actions(self.shield, wanted, sim, self._rows, q)
-        kind = self.kinds[int(verdict[0]) - 1] if verdict[0] else ""
+        kind = intervention_kinds(self.mode, verdict)[0]
         if kind:
             self._counts[kind] += 1
         obs_next, reward, terminated, truncated, info = self.env.step(safe[0])
