@@ -5,16 +5,18 @@ Run (from the repository root)::
     python -m experiments.ensemble_report [--episodes 1000] [--runs results/runs_ensemble]
         [--dqn results/runs] [--ood results/ood.csv] [--out results/ensemble]
         [--threshold 0.02] [--thresholds T ...] [--sweep-episodes N] [--cv-episodes N]
-        [--seeds 0 1 2] [--keep-existing] [--render]
+        [--seeds 0 1 2] [--group agent2-cnn] [--keep-existing] [--render]
 
 writes ``<out>.csv`` (every evaluation, one row each), ``<out>.md`` and the figures
 ``<out>/threshold_<case>.png`` (the threshold's trade-off) and ``<out>/cv_standstill.png``
 (c_v over one ``standstill`` episode). docs/ensemble.md, "Results", says what each holds.
 
-The ensemble models are ``<runs>/<case>/agent2-cnn/seed<k>/final_model.zip`` (as
+The ensemble models are ``<runs>/<case>/<group>/seed<k>/final_model.zip`` (as
 ``experiments.collect_run`` lays them out; a run folder of the training command,
-``agent2-cnn-ensemble``, is read too), the DQN models those of the committed grid,
-``<dqn>/<case>/agent2-cnn/seed*/final_model.zip``. An expected ensemble seed (``--seeds``)
+``<group>-ensemble``, is read too), the DQN models those of the committed grid,
+``<dqn>/<case>/<group>/seed*/final_model.zip``; ``--group`` is the agent-net, ``agent2-cnn``
+by default, whose report goes to ``results/ensemble``, another's to
+``results/ensemble_<group>``. An expected ensemble seed (``--seeds``)
 without a model is a ``pending`` row of the CSV and the tables, never an error.
 
 Every evaluation goes through :mod:`experiments.ood` (the evaluate command's own code, on
@@ -56,7 +58,9 @@ from truck_lanes.sim import VARIANTS as VARIANT_DEFS
 CASES = ood.OOD_CASES
 """The cases of the report: those with situations outside training."""
 GROUP = "agent2-cnn"
-"""The agent-net of the ensemble runs, and of the DQN models they are set against."""
+"""The default agent-net of the ensemble runs, and of the DQN models they are set against."""
+GROUPS = ("agent1-cnn", "agent1-fcnn", "agent2-cnn", "agent2-fcnn")
+"""The agent-nets an ensemble report is made for (``--group``)."""
 SEEDS = (0, 1, 2)
 """The ensemble runs' training seeds (three per case)."""
 PAPER_STEPS = 2_000_000
@@ -82,6 +86,8 @@ KEEP_PI = 0.01
 """A working threshold keeps the `mean` policy's in-distribution p̃ within this share of it."""
 FALLBACK_THROUGHOUT = 0.5
 """A rule that falls back in at least this share of in-distribution episodes is flagged."""
+PER_MODEL = "cv_model"
+"""The label of claim 4's rows: each model's cv rule at its own working threshold."""
 SEARCH_EPISODES = 100
 """Episodes searched for the c_v figure's ``standstill`` episode."""
 POLICY_NAMES = {
@@ -98,12 +104,14 @@ POLICY_NAMES = {
 # --------------------------------------------------------------------------- models and jobs
 
 
-def ensemble_models(root: Path, env: str, seeds: Iterable[int]) -> dict[int, Path | None]:
+def ensemble_models(
+    root: Path, env: str, seeds: Iterable[int], group: str = GROUP
+) -> dict[int, Path | None]:
     """The final ensemble model of each expected seed of ``env``, or None (pending)."""
     out: dict[int, Path | None] = {}
     for seed in seeds:
         out[seed] = None
-        for folder in (GROUP, f"{GROUP}-ensemble"):
+        for folder in (group, f"{group}-ensemble"):
             path = Path(root) / env / folder / f"seed{seed}" / "final_model.zip"
             if path.is_file():
                 out[seed] = path
@@ -193,9 +201,9 @@ def equal_steps_lines(
     ]
 
 
-def dqn_models(root: Path, env: str) -> list[Path]:
+def dqn_models(root: Path, env: str, group: str = GROUP) -> list[Path]:
     """The committed grid's final DQN models of ``env``, by seed."""
-    return sorted(Path(root).glob(f"{env}/{GROUP}/seed*/final_model.zip"))
+    return sorted(Path(root).glob(f"{env}/{group}/seed*/final_model.zip"))
 
 
 def cv_label(threshold: float) -> str:
@@ -204,7 +212,10 @@ def cv_label(threshold: float) -> str:
 
 
 def policy_jobs(
-    ensembles: dict[str, dict[int, Path | None]], dqn: dict[str, list[Path]], threshold: float
+    ensembles: dict[str, dict[int, Path | None]],
+    dqn: dict[str, list[Path]],
+    threshold: float,
+    group: str = GROUP,
 ) -> list[ood.Job]:
     """The main tables' evaluations: DQN under each safety mode, the ensemble's two rules.
 
@@ -218,7 +229,7 @@ def policy_jobs(
             for path in dqn.get(env, []):
                 for mode in DQN_SAFETY:
                     out.append(
-                        ood.Job(env, variant, "dqn", GROUP, path.parent.name, mode, str(path), ())
+                        ood.Job(env, variant, "dqn", group, path.parent.name, mode, str(path), ())
                     )
             for seed, model in ensembles.get(env, {}).items():
                 if model is None:
@@ -229,15 +240,15 @@ def policy_jobs(
                     ("mean", "on", ("uncertainty=mean",)),
                 ):
                     out.append(
-                        ood.Job(env, variant, label, GROUP, f"seed{seed}", mode, str(model), extra)
+                        ood.Job(env, variant, label, group, f"seed{seed}", mode, str(model), extra)
                     )
     return out
 
 
-def cv_dist_jobs(ensembles: dict[str, dict[int, Path | None]]) -> list[ood.Job]:
+def cv_dist_jobs(ensembles: dict[str, dict[int, Path | None]], group: str = GROUP) -> list[ood.Job]:
     """Per ensemble model and variant, the c_v of the mean-Q policy's decisions."""
     return [
-        ood.Job(env, variant, "cv_dist", GROUP, f"seed{seed}", "off", str(path), ())
+        ood.Job(env, variant, "cv_dist", group, f"seed{seed}", "off", str(path), ())
         for env in CASES
         for variant in VARIANTS[env]
         for seed, path in ensembles.get(env, {}).items()
@@ -246,7 +257,10 @@ def cv_dist_jobs(ensembles: dict[str, dict[int, Path | None]]) -> list[ood.Job]:
 
 
 def sweep_jobs(
-    ensembles: dict[str, dict[int, Path | None]], thresholds: Sequence[float], threshold: float
+    ensembles: dict[str, dict[int, Path | None]],
+    thresholds: Sequence[float],
+    threshold: float,
+    group: str = GROUP,
 ) -> list[ood.Job]:
     """The cv rule at every threshold of the sweep but the main one (a main-table row)."""
     return [
@@ -254,7 +268,7 @@ def sweep_jobs(
             env,
             variant,
             cv_label(t),
-            GROUP,
+            group,
             f"seed{seed}",
             "off",
             str(path),
@@ -270,7 +284,7 @@ def sweep_jobs(
 
 
 def pending_rows(
-    ensembles: dict[str, dict[int, Path | None]], threshold: float
+    ensembles: dict[str, dict[int, Path | None]], threshold: float, group: str = GROUP
 ) -> list[dict[str, Any]]:
     """One ``pending`` row per missing ensemble model, variant and rule."""
     return [
@@ -278,7 +292,7 @@ def pending_rows(
             "env": env,
             "variant": variant,
             "label": label,
-            "group": GROUP,
+            "group": group,
             "seed": f"seed{seed}",
             "safety": "off",
             "status": "pending",
@@ -693,6 +707,79 @@ def working_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str
     return lines
 
 
+def model_thresholds(
+    frame: pd.DataFrame, env: str, thresholds: Sequence[float]
+) -> dict[str, float | None]:
+    """Per ensemble seed of ``env``, its own :func:`working_threshold` (None if none keeps it).
+
+    The seeds' spreads differ in scale, so one threshold per case may fall back throughout
+    for one seed and never for another; here each model's threshold is chosen on its own
+    in-distribution rows, by the same rule.
+    """
+    ens = frame[(frame["env"] == env) & (frame["label"] != "dqn") & (frame["status"] == "done")]
+    seeds = sorted(set(ens.loc[ens["label"] == "mean", "seed"].astype(str)))
+    return {s: working_threshold(ens[ens["seed"] == s], env, thresholds) for s in seeds}
+
+
+def per_model_frame(frame: pd.DataFrame, env: str, chosen: dict[str, float | None]) -> pd.DataFrame:
+    """The rows of ``env`` for claim 4: DQN, and per seed with a threshold its `mean` rows
+    and its cv rows at that threshold, relabelled :data:`PER_MODEL`.
+
+    A seed without a working threshold drops out of both ensemble policies, so that the two
+    are compared on the same models.
+    """
+    rows = frame[frame["env"] == env]
+    parts = [rows[rows["label"] == "dqn"]]
+    for seed, t in chosen.items():
+        if t is None:
+            continue
+        mine = rows[(rows["seed"] == seed) & (rows["label"] != "dqn")]
+        parts.append(mine[mine["label"] == "mean"])
+        rule = mine[mine["label"] == cv_label(t)].copy()
+        rule["label"] = PER_MODEL
+        parts.append(rule)
+    return pd.concat(parts, ignore_index=True)
+
+
+def model_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str]:
+    """Claim 2 again, at each model's own working threshold: Markdown lines."""
+    lines = [
+        "### 4. At a threshold chosen per model",
+        "",
+        "The same choice as in 3., made for each ensemble model on its own in-distribution "
+        "rows; each model is then read outside the distribution at its own threshold, and "
+        "the figures are means over the models that have one.",
+        "",
+    ]
+    verdicts: list[bool] = []
+    nothing = 0
+    for env in CASES:
+        chosen = model_thresholds(frame, env, thresholds)
+        if not chosen:
+            lines.append(f"- {env}: pending (no evaluated ensemble model).")
+            continue
+        named = ", ".join(
+            f"{seed} {'none' if t is None else f'{t:g}'}" for seed, t in chosen.items()
+        )
+        sub = per_model_frame(frame, env, chosen)
+        rule = summary(sub, env, TRAIN_VARIANT, PER_MODEL)
+        mean = summary(sub, env, TRAIN_VARIANT, "mean")
+        if rule is None or mean is None:
+            lines.append(f"- {env}: thresholds {named}: no model has one.")
+            continue
+        lines.append(
+            f"- {env}: thresholds {named}; in distribution the cv rule is collision-free in "
+            f"{_pct(rule['collision_free'])} % at p̃ {rule['performance_index']:.3f} "
+            f"({rule.get('fallbacks_per_episode', math.nan):.2f} fallbacks per episode), the "
+            f"`mean` policy of the same models in {_pct(mean['collision_free'])} % at "
+            f"{mean['performance_index']:.3f}."
+        )
+        nothing += _removals(sub, env, PER_MODEL, lines, verdicts)
+    what = "at each model's own working threshold, the cv rule removes most"
+    lines += ["", _verdict(verdicts, what + " of the `mean` policy's collisions", nothing), ""]
+    return lines
+
+
 def _seeds(n: int) -> str:
     return f"{n} seed" + ("s" if n != 1 else "")
 
@@ -890,11 +977,14 @@ def render_md(
     ood_csv: str,
     training: str = "",
     equal_steps: Sequence[str] = (),
+    group: str = GROUP,
 ) -> str:
     """``<out>.md`` from the rows of ``<out>.csv``.
 
-    ``training``: :func:`training_text`; ``equal_steps``: :func:`equal_steps_lines`.
+    ``training``: :func:`training_text`; ``equal_steps``: :func:`equal_steps_lines`;
+    ``group``: the agent-net of the ensemble and the DQN models.
     """
+    name = group_name(group)
     cv = cv_label(threshold)
     done = frame[frame["status"] == "done"]
     wall = (
@@ -911,8 +1001,8 @@ def render_md(
         f"included). {pending_text(frame, n_expected)}",
         "",
         *([training, ""] if training else []),
-        f"The ensemble is Agent2-CNN, K = 10 randomized-prior members (docs/ensemble.md); DQN "
-        f"is Agent2-CNN of the committed grid (results/runs). Each row is evaluated on the "
+        f"The ensemble is {name}, K = 10 randomized-prior members (docs/ensemble.md); DQN "
+        f"is {name} of the committed grid (results/runs). Each row is evaluated on the "
         f"same fixed episodes of its variant ({', '.join(f'{n:,}' for n in n_eps) or '–'} per "
         "row), through the evaluate command's code: `mean` is `uncertainty=mean`, `cv` is "
         f"`uncertainty=cv threshold={threshold:g}` (the author's threshold) with its IDM "
@@ -934,6 +1024,7 @@ def render_md(
         ]
     lines += ["## The author's claims, as found", "", *claims(frame, threshold)]
     lines += working_claims(frame, thresholds)
+    lines += model_claims(frame, thresholds)
     policies = [("dqn", "off"), ("dqn", "on"), ("mean", "off"), (cv, "off"), ("mean", "on")]
     lines += ["## In distribution", ""]
     for env in CASES:
@@ -995,7 +1086,7 @@ def render_md(
         lines += [
             f"Model `{trace['model']}`, cv rule at {trace['threshold']:g}"
             + (
-                " (the highway's working threshold, claim 3)"
+                " (this model's working threshold, claim 4)"
                 if not math.isclose(trace["threshold"], threshold)
                 else ""
             )
@@ -1014,6 +1105,17 @@ def render_md(
     else:
         lines += ["pending (no highway ensemble model yet)", ""]
     return "\n".join(lines)
+
+
+def group_name(group: str) -> str:
+    """The agent-net as the docs write it: ``agent1-cnn`` is ``Agent1-CNN``."""
+    agent, _, net = group.partition("-")
+    return f"{agent.capitalize()}-{net.upper()}"
+
+
+def default_out(group: str) -> Path:
+    """Where the report of ``group`` goes: ``results/ensemble`` for :data:`GROUP`."""
+    return Path("results/ensemble" if group == GROUP else f"results/ensemble_{group}")
 
 
 def expected_episodes(
@@ -1036,7 +1138,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--runs", type=Path, default=Path("results/runs_ensemble"))
     ap.add_argument("--dqn", type=Path, default=Path("results/runs"))
     ap.add_argument("--ood", type=Path, default=Path("results/ood.csv"), help="DQN rows to reuse")
-    ap.add_argument("--out", type=Path, default=Path("results/ensemble"))
+    ap.add_argument(
+        "--group",
+        default=GROUP,
+        choices=GROUPS,
+        help="the agent-net of the ensemble runs and of the DQN models set against them",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="default: results/ensemble for agent2-cnn, else results/ensemble_<group>",
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     ap.add_argument("--threshold", type=float, default=THRESHOLD)
     ap.add_argument("--thresholds", type=float, nargs="+", default=None, help="the sweep's")
@@ -1045,6 +1158,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--keep-existing", action="store_true")
     ap.add_argument("--render", action="store_true")
     args = ap.parse_args(argv)
+    args.out = args.out or default_out(args.group)
     argv = list(sys.argv[1:] if argv is None else argv)
     sweep_episodes = args.sweep_episodes or args.episodes
     cv_episodes = args.cv_episodes or min(200, args.episodes)
@@ -1052,8 +1166,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     words = [a for a in argv if a not in ("--keep-existing", "--render")]
     command = " ".join(["python -m experiments.ensemble_report", *(shlex.quote(a) for a in words)])
 
-    ensembles = {env: ensemble_models(args.runs, env, args.seeds) for env in CASES}
-    dqn = {env: dqn_models(args.dqn, env) for env in CASES}
+    group = args.group
+    ensembles = {env: ensemble_models(args.runs, env, args.seeds, group) for env in CASES}
+    dqn = {env: dqn_models(args.dqn, env, group) for env in CASES}
     n_expected = len(CASES) * len(args.seeds)
     present = sum(p is not None for m in ensembles.values() for p in m.values())
     print(
@@ -1075,8 +1190,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             str(r["label"]), args.episodes, cv_episodes, sweep_episodes, args.threshold
         )
     ]
-    main_jobs = policy_jobs(ensembles, dqn, args.threshold)
-    dist_jobs = cv_dist_jobs(ensembles)
+    main_jobs = policy_jobs(ensembles, dqn, args.threshold, group)
+    dist_jobs = cv_dist_jobs(ensembles, group)
     if not args.render:
         todo = ood.missing(main_jobs, rows)
         rows += reuse_ood_rows(args.ood, todo, args.episodes)
@@ -1090,7 +1205,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     thresholds = sorted(args.thresholds) if args.thresholds else sweep_thresholds(frame)
     if thresholds and not any(math.isclose(t, args.threshold) for t in thresholds):
         thresholds = sorted([*thresholds, args.threshold])
-    sweep = sweep_jobs(ensembles, thresholds, args.threshold)
+    sweep = sweep_jobs(ensembles, thresholds, args.threshold, group)
     if not args.render:
         todo = ood.missing(sweep, rows)
         print(
@@ -1103,7 +1218,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     # asked for would otherwise enter the tables.
     wanted = {j.key() for j in (*main_jobs, *dist_jobs, *sweep)}
     rows = [r for r in rows if tuple(str(r[k]) for k in ood.KEY) in wanted]
-    rows += pending_rows(ensembles, args.threshold)
+    rows += pending_rows(ensembles, args.threshold, group)
     frame = numeric(pd.DataFrame(rows, columns=None if rows else list(ood.KEY)))
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(csv_path, index=False)
@@ -1118,16 +1233,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                 else str(path)
             )
     trace = None
-    highway = [p for p in ensembles.get("highway", {}).values() if p is not None]
+    highway = [(s, p) for s, p in ensembles.get("highway", {}).items() if p is not None]
     if highway:
+        seed, model = highway[0]
         search = min(SEARCH_EPISODES, args.episodes)
-        print(
-            f"c_v figure: searching {search} standstill episodes of {highway[0]}", file=sys.stderr
-        )
-        # At the author's threshold the rule may fall back from the first decision on; the
-        # working threshold shows when the spread rises as the stopped car comes near.
-        trace_t = working_threshold(frame, "highway", thresholds) or args.threshold
-        trace = standstill_trace(highway[0], trace_t, search)
+        print(f"c_v figure: searching {search} standstill episodes of {model}", file=sys.stderr)
+        # At the author's threshold the rule may fall back from the first decision on; a
+        # working threshold shows when the spread rises as the stopped car comes near. The
+        # model's own, as the seeds' spreads differ in scale (claim 4).
+        own = model_thresholds(frame, "highway", thresholds).get(f"seed{seed}")
+        trace_t = own or args.threshold
+        trace = standstill_trace(model, trace_t, search)
         path = fig_dir / "cv_standstill.png"
         trace_figure(trace, trace_t, path)
         figures["trace"] = (
@@ -1146,6 +1262,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         ood_csv=str(args.ood),
         training=training_text(ensembles),
         equal_steps=equal_steps_lines(ensembles, dqn),
+        group=group,
     )
     md_path.write_text(md, encoding="utf-8")
     print(f"wrote {csv_path}, {md_path} and {len(figures)} figures in {fig_dir}", file=sys.stderr)

@@ -270,3 +270,54 @@ def test_the_working_threshold_is_chosen_in_distribution_and_read_outside_it() -
     # At the author's threshold the rule is flagged as the fallback driving throughout.
     flagged = "\n".join(er.claims(frame, er.THRESHOLD))
     assert "highway: at 0.02 the cv rule falls back in 100 % of the in-distribution" in flagged
+
+
+def test_each_model_is_read_at_its_own_working_threshold() -> None:
+    # Seed 0's spread is small: 0.1 keeps its driving. Seed 1's is large: only 0.5 does.
+    rows = [
+        _row("highway", "train", "mean", 0, 1.0, 1.10),
+        _row("highway", "train", "cv0.1", 0, 1.0, 1.10),
+        _row("highway", "train", "cv0.5", 0, 1.0, 1.10),
+        _row("highway", "train", "mean", 1, 1.0, 1.12),
+        _row("highway", "train", "cv0.1", 1, 1.0, 0.87),
+        _row("highway", "train", "cv0.5", 1, 1.0, 1.12),
+        _row("highway", "standstill", "mean", 0, 0.90, 5.0),
+        _row("highway", "standstill", "cv0.1", 0, 1.0, 5.0),
+        _row("highway", "standstill", "cv0.5", 0, 0.90, 5.0),
+        _row("highway", "standstill", "mean", 1, 0.90, 5.0),
+        _row("highway", "standstill", "cv0.1", 1, 1.0, 1.0),
+        _row("highway", "standstill", "cv0.5", 1, 0.92, 5.0),
+        # A DQN model of the same seed name is another model: it never picks a threshold.
+        _row("highway", "train", "dqn", 1, 0.5, 0.5),
+    ]
+    frame = er.numeric(pd.DataFrame(rows))
+    assert er.model_thresholds(frame, "highway", [0.1, 0.5]) == {"seed0": 0.1, "seed1": 0.5}
+    # One threshold for the case must be 0.5 and removes little; per model, seed 0 reads 0.1.
+    assert er.working_threshold(frame, "highway", [0.1, 0.5]) == 0.5
+    text = "\n".join(er.model_claims(frame, [0.1, 0.5]))
+    assert "- highway: thresholds seed0 0.1, seed1 0.5;" in text
+    # mean: (100 + 100) / 2 collisions; per-model rule: (0 + 80) / 2 = 40, 60 % removed.
+    assert "`mean` 100.0, `cv` 40.0" in text and "removes 60 % of them: **most**" in text
+    assert "overtake: pending" in text
+    # A seed without a working threshold leaves both ensemble policies' figures.
+    chosen = {"seed0": 0.1, "seed1": None}
+    sub = er.per_model_frame(frame, "highway", chosen)
+    assert set(sub.loc[sub["label"] != "dqn", "seed"]) == {"seed0"}
+    assert set(sub["label"]) == {"dqn", "mean", er.PER_MODEL}
+
+
+def test_the_report_of_another_agent_reads_its_own_runs(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    for rel in ("highway/agent1-cnn/seed0", "highway/agent2-cnn/seed1"):
+        (runs / rel).mkdir(parents=True)
+        (runs / rel / "final_model.zip").write_bytes(b"")
+    found = er.ensemble_models(runs, "highway", er.SEEDS, "agent1-cnn")
+    assert [s for s, p in found.items() if p is not None] == [0]
+    assert er.default_out("agent1-cnn") == Path("results/ensemble_agent1-cnn")
+    assert er.default_out(er.GROUP) == Path("results/ensemble")
+    assert er.group_name("agent1-cnn") == "Agent1-CNN"
+    assert {r["group"] for r in er.pending_rows({"highway": found}, 0.02, "agent1-cnn")} == {
+        "agent1-cnn"
+    }
+    with pytest.raises(SystemExit):
+        er.main(["--group", "agent3-cnn"])
