@@ -1087,8 +1087,8 @@ def render_md(
             f"Model `{trace['model']}`, cv rule at {trace['threshold']:g}"
             + (
                 " (this model's working threshold, claim 4)"
-                if not math.isclose(trace["threshold"], threshold)
-                else ""
+                if trace.get("own_threshold")
+                else " (the main threshold: no threshold of the sweep keeps this model's driving)"
             )
             + ". The episode is the evaluation "
             f"episode of seed {trace['seed']}, of the first {trace['search']} evaluation "
@@ -1243,7 +1243,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         # model's own, as the seeds' spreads differ in scale (claim 4).
         own = model_thresholds(frame, "highway", thresholds).get(f"seed{seed}")
         trace_t = own or args.threshold
-        trace = standstill_trace(model, trace_t, search)
+        trace = {**standstill_trace(model, trace_t, search), "own_threshold": own is not None}
         path = fig_dir / "cv_standstill.png"
         trace_figure(trace, trace_t, path)
         figures["trace"] = (
