@@ -722,11 +722,11 @@ def model_thresholds(
 
 
 def per_model_frame(frame: pd.DataFrame, env: str, chosen: dict[str, float | None]) -> pd.DataFrame:
-    """The rows of ``env`` for claim 4: DQN, and per seed with a threshold its `mean` rows
-    and its cv rows at that threshold, relabelled :data:`PER_MODEL`.
+    """The rows of ``env`` for claim 4, each model's cv rule relabelled :data:`PER_MODEL`.
 
-    A seed without a working threshold drops out of both ensemble policies, so that the two
-    are compared on the same models.
+    DQN's rows, and per seed with a threshold in ``chosen`` its `mean` rows and its cv rows
+    at that threshold. A seed without a working threshold drops out of both ensemble
+    policies, so that the two are compared on the same models.
     """
     rows = frame[frame["env"] == env]
     parts = [rows[rows["label"] == "dqn"]]
