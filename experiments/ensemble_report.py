@@ -672,6 +672,19 @@ def working_threshold(frame: pd.DataFrame, env: str, thresholds: Sequence[float]
     return None
 
 
+def _kept_line(
+    env: str, threshold: str, rule: dict[str, Any], mean: dict[str, Any], mean_name: str
+) -> str:
+    """A case's line of claims 3 and 4: the cv rule in distribution beside the `mean` policy."""
+    return (
+        f"- {env}: {threshold}; in distribution the cv rule is collision-free in "
+        f"{_pct(rule['collision_free'])} % at p̃ {rule['performance_index']:.3f} "
+        f"({rule.get('fallbacks_per_episode', math.nan):.2f} fallbacks per episode), the "
+        f"{mean_name} in {_pct(mean['collision_free'])} % at "
+        f"{mean['performance_index']:.3f}."
+    )
+
+
 def working_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str]:
     """Claim 2 again, at each case's :func:`working_threshold`: Markdown lines."""
     lines = [
@@ -694,13 +707,7 @@ def working_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str
         rule = summary(frame, env, TRAIN_VARIANT, cv_label(t))
         mean = summary(frame, env, TRAIN_VARIANT, "mean")
         assert rule is not None and mean is not None
-        lines.append(
-            f"- {env}: threshold {t:g}; in distribution the cv rule is collision-free in "
-            f"{_pct(rule['collision_free'])} % at p̃ {rule['performance_index']:.3f} "
-            f"({rule.get('fallbacks_per_episode', math.nan):.2f} fallbacks per episode), the "
-            f"`mean` policy in {_pct(mean['collision_free'])} % at "
-            f"{mean['performance_index']:.3f}."
-        )
+        lines.append(_kept_line(env, f"threshold {t:g}", rule, mean, "`mean` policy"))
         nothing += _removals(frame, env, cv_label(t), lines, verdicts)
     what = "at a threshold that keeps the in-distribution driving, the cv rule removes most"
     lines += ["", _verdict(verdicts, what + " of the `mean` policy's collisions", nothing), ""]
@@ -768,11 +775,7 @@ def model_claims(frame: pd.DataFrame, thresholds: Sequence[float]) -> list[str]:
             lines.append(f"- {env}: thresholds {named}: no model has one.")
             continue
         lines.append(
-            f"- {env}: thresholds {named}; in distribution the cv rule is collision-free in "
-            f"{_pct(rule['collision_free'])} % at p̃ {rule['performance_index']:.3f} "
-            f"({rule.get('fallbacks_per_episode', math.nan):.2f} fallbacks per episode), the "
-            f"`mean` policy of the same models in {_pct(mean['collision_free'])} % at "
-            f"{mean['performance_index']:.3f}."
+            _kept_line(env, f"thresholds {named}", rule, mean, "`mean` policy of the same models")
         )
         nothing += _removals(sub, env, PER_MODEL, lines, verdicts)
     what = "at each model's own working threshold, the cv rule removes most"
