@@ -1,0 +1,5 @@
+- algo=ensemble
+- agent=agent1
+- net=cnn
+- env=highway
+- seed=2

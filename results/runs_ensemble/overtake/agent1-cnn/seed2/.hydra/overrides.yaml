@@ -1,0 +1,5 @@
+- algo=ensemble
+- agent=agent1
+- net=cnn
+- env=overtake
+- seed=2
